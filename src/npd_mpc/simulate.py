@@ -141,8 +141,11 @@ class SimulationResult:
             w = csv.writer(fh)
             w.writerow(header)
             for k in rows:
-                w.writerow([f"{self.t[k]:.6g}"] + [repr(float(v)) for v in self.q[k]]
-                           + [repr(float(v)) for v in self.u[k]])
+                w.writerow(
+                    [f"{self.t[k]:.6g}"]
+                    + [repr(float(v)) for v in self.q[k]]
+                    + [repr(float(v)) for v in self.u[k]]
+                )
         return path
 
 
@@ -180,7 +183,6 @@ def simulate(
         raise ConfigurationError(
             f"duration, dt and control_period must be > 0 s; got {duration}, {dt}, {control_period}"
         )
-    n = team.n_robots
     ratio = max(1, round(control_period / dt))
     n_steps = int(math.ceil(duration / dt - 1e-9))
     hd = team.grasp_map(qk) if h_d is None else np.asarray(h_d, dtype=float)
@@ -218,19 +220,26 @@ def simulate(
             t = t0 + k * dt
             if k % ratio == 0:
                 if controller.done:
-                    status, reason = "stopped", f"controller {controller.name} finished at t = {t:.3f} s"
+                    status, reason = (
+                        "stopped",
+                        f"controller {controller.name} finished at t = {t:.3f} s",
+                    )
                     break
                 try:
                     u = np.asarray(controller(t, qk.copy()), dtype=float).reshape(-1)
                 except Exception as e:  # recorded, never lost: the run so far is kept
                     status = "controller_error"
-                    reason = f"controller {controller.name} raised at t = {t:.3f} s: " \
-                             f"{type(e).__name__}: {e}"
+                    reason = (
+                        f"controller {controller.name} raised at t = {t:.3f} s: "
+                        f"{type(e).__name__}: {e}"
+                    )
                     break
                 if u.shape != (team.n_u,) or not np.all(np.isfinite(u)):
                     status = "controller_error"
-                    reason = (f"controller {controller.name} returned u of shape {u.shape} "
-                              f"(expected ({team.n_u},), finite) at t = {t:.3f} s")
+                    reason = (
+                        f"controller {controller.name} returned u of shape {u.shape} "
+                        f"(expected ({team.n_u},), finite) at t = {t:.3f} s"
+                    )
                     break
                 ctrl_idx.append(k)
                 infos.append({"t": t, **controller.info()})
@@ -260,8 +269,10 @@ def simulate(
             if bad.size:
                 i = int(bad[0])
                 status = "singularity"
-                reason = (f"robot {i} (0-based) reached X = {X[i]:.2e} m (|X| < {x_tol:g} m) at "
-                          f"t = {t + dt:.3f} s: the xi_x/xi_y modes are singular there")
+                reason = (
+                    f"robot {i} (0-based) reached X = {X[i]:.2e} m (|X| < {x_tol:g} m) at "
+                    f"t = {t + dt:.3f} s: the xi_x/xi_y modes are singular there"
+                )
                 break
     finally:
         bar.close()

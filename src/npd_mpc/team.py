@@ -97,9 +97,7 @@ class NumericFunction:
         for dst, a in zip(self._in, args):
             dst[:] = np.ravel(a, order="F")
         self._eval()
-        res = tuple(
-            o.reshape(shape, order="F").copy() for o, shape in zip(self._out, self._shapes)
-        )
+        res = tuple(o.reshape(shape, order="F").copy() for o, shape in zip(self._out, self._shapes))
         return res[0] if len(res) == 1 else res
 
 
@@ -204,7 +202,8 @@ class Team:
         if not np.all(np.isfinite(ll)) or np.any(ll <= 0.0):
             bad = int(np.argwhere(~(np.isfinite(ll) & (ll > 0)))[0, 0])
             raise ConfigurationError(
-                f"link lengths must be finite and > 0 m; robot {bad} (0-based) has {tuple(ll[bad])}"
+                f"robot {bad} (0-based) has link lengths l1 = {ll[bad, 0]:g} m, l2 = {ll[bad, 1]:g} m; "
+                "both must be finite and > 0"
             )
         self._ll = ll
         self._ll.setflags(write=False)

@@ -1,0 +1,208 @@
+"""Exact signed distances between vertical extrusions ("2-D plus height"), in plain Python floats.
+
+Every body and obstacle of :mod:`npd_mpc.geometry` is a *rounded prism*::
+
+    S = (C (+) D2(r)) x [z0, z1]  (+)  B3(s)
+
+with ``C`` a convex 2-D *core* (a point, a segment, or a CCW convex polygon), ``D2(r)`` a disc of
+radius ``r`` (cylinders), ``[z0, z1]`` a vertical interval and ``B3(s)`` a ball of radius ``s``
+(capsules: a horizontal segment swept by a ball). The Minkowski difference of two such sets is again
+of that form, so their signed distance splits exactly into a 2-D signed distance between convex
+polygons and a 1-D interval gap (see :func:`prism_distance`). This is the fallback the package uses
+instead of FCL's narrow phase wherever FCL's GJK/EPA is inexact (curved shapes; see ``world.py``).
+
+Conventions: ``d < 0`` is penetration (minus the minimum translation that separates); witness points
+``a`` (on the first set) and ``b`` (on the second) satisfy ``a - b = d * n`` with ``n`` the unit
+normal pointing from the second set to the first (moving the first set along ``n`` increases ``d``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+Point2 = tuple[float, float]
+Core = Sequence[Point2]
+
+_TIE = 1e-12  # [m] two support values closer than this are one feature (parallel edges)
+
+
+def _seg_point(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> tuple:
+    """Closest point of segment [a, b] to p: returns (squared distance, cx, cy)."""
+    ex, ey = bx - ax, by - ay
+    ee = ex * ex + ey * ey
+    t = ((px - ax) * ex + (py - ay) * ey) / ee if ee > 0.0 else 0.0
+    if t < 0.0:
+        t = 0.0
+    elif t > 1.0:
+        t = 1.0
+    cx, cy = ax + t * ex, ay + t * ey
+    return (px - cx) ** 2 + (py - cy) ** 2, cx, cy
+
+
+def _edges(core: Core) -> list[tuple[float, float, float, float]]:
+    """Segments of a core (one for a 2-gon, k for a k-gon, none for a point)."""
+    k = len(core)
+    if k == 1:
+        return []
+    if k == 2:
+        return [(core[0][0], core[0][1], core[1][0], core[1][1])]
+    return [(core[i][0], core[i][1], core[(i + 1) % k][0], core[(i + 1) % k][1]) for i in range(k)]
+
+
+def _closest_disjoint(a: Core, b: Core) -> tuple[float, float, float, float, float]:
+    """Distance and witness points (ax, ay, bx, by) of two disjoint convex cores."""
+    best = math.inf
+    wa = wb = (0.0, 0.0)
+    eb = _edges(b)
+    ea = _edges(a)
+    for px, py in a:
+        if eb:
+            for sx, sy, tx, ty in eb:
+                d2, cx, cy = _seg_point(px, py, sx, sy, tx, ty)
+                if d2 < best:
+                    best, wa, wb = d2, (px, py), (cx, cy)
+        else:
+            for qx, qy in b:
+                d2 = (px - qx) ** 2 + (py - qy) ** 2
+                if d2 < best:
+                    best, wa, wb = d2, (px, py), (qx, qy)
+    for qx, qy in b:
+        for sx, sy, tx, ty in ea:
+            d2, cx, cy = _seg_point(qx, qy, sx, sy, tx, ty)
+            if d2 < best:
+                best, wa, wb = d2, (cx, cy), (qx, qy)
+    return math.sqrt(best), wa[0], wa[1], wb[0], wb[1]
+
+
+def core_distance(a: Core, b: Core) -> tuple[float, float, float, float, float, float, float]:
+    """Signed distance of two convex 2-D cores with witnesses and normal.
+
+    Returns ``(d, ax, ay, bx, by, nx, ny)`` [m]; ``a - b = d n``, ``n`` unit, from ``b`` to ``a``.
+    Penetration depth is exact (separating-axis test over both cores' edge normals, which are the
+    edge normals of the Minkowski difference).
+    """
+    # Separating-axis pass: h_M(m) = h_A(m) + h_B(-m) over the outward edge normals of both cores.
+    best = math.inf
+    best_sep = -math.inf
+    info: tuple | None = None
+    sep_n = (1.0, 0.0)
+    for owner, p, q in ((0, a, b), (1, b, a)):
+        k = len(p)
+        if k < 2:
+            continue
+        for i in range(k):
+            p0x, p0y = p[i]
+            p1x, p1y = p[(i + 1) % k]
+            ex, ey = p1x - p0x, p1y - p0y
+            inv = 1.0 / math.hypot(ex, ey)
+            ux, uy = ey * inv, -ex * inv  # outward for a CCW polygon (both sides for a 2-gon)
+            hp = p0x * ux + p0y * uy
+            qmin = math.inf
+            for qx, qy in q:
+                v = qx * ux + qy * uy
+                if v < qmin:
+                    qmin = v
+            pen = hp - qmin
+            if pen < best:
+                best = pen
+                info = (owner, i, ux, uy, hp, qmin)
+            if -pen > best_sep:
+                best_sep = -pen
+                # normal (from b to a) of this separating axis
+                sep_n = (-ux, -uy) if owner == 0 else (ux, uy)
+    if info is not None and best > 0.0:
+        owner, i, ux, uy, hp, qmin = info
+        p, q = (a, b) if owner == 0 else (b, a)
+        k = len(p)
+        # witness on q: its support along -u (ties -> middle of the overlap of the parallel edges)
+        tied = [v for v in q if v[0] * ux + v[1] * uy <= qmin + _TIE]
+        if len(tied) == 1:
+            wqx, wqy = tied[0]
+        else:
+            tx, ty = -uy, ux
+            p0, p1 = p[i], p[(i + 1) % k]
+            ts = [v[0] * tx + v[1] * ty for v in tied]
+            lo = max(min(ts), min(p0[0] * tx + p0[1] * ty, p1[0] * tx + p1[1] * ty))
+            hi = min(max(ts), max(p0[0] * tx + p0[1] * ty, p1[0] * tx + p1[1] * ty))
+            tm = 0.5 * (lo + hi) if lo <= hi else (lo if lo > max(ts) else hi)
+            tm = min(max(tm, min(ts)), max(ts))
+            v0 = tied[0]
+            s = tm - (v0[0] * tx + v0[1] * ty)
+            wqx, wqy = v0[0] + s * tx, v0[1] + s * ty
+        wpx, wpy = wqx + best * ux, wqy + best * uy  # on p's edge line
+        if owner == 0:  # edge of a: a moves along -u
+            return -best, wpx, wpy, wqx, wqy, -ux, -uy
+        return -best, wqx, wqy, wpx, wpy, ux, uy
+    d, ax, ay, bx, by = _closest_disjoint(a, b)
+    if d > 1e-12:
+        return d, ax, ay, bx, by, (ax - bx) / d, (ay - by) / d
+    return d, ax, ay, bx, by, sep_n[0], sep_n[1]
+
+
+def footprint_distance(
+    a: Core, ra: float, b: Core, rb: float
+) -> tuple[float, float, float, float, float, float, float]:
+    """Signed distance of 2-D footprints ``a (+) D(ra)`` and ``b (+) D(rb)`` (same return as
+    :func:`core_distance`, witnesses on the rounded boundaries)."""
+    d, ax, ay, bx, by, nx, ny = core_distance(a, b)
+    return d - ra - rb, ax - ra * nx, ay - ra * ny, bx + rb * nx, by + rb * ny, nx, ny
+
+
+def prism_distance(
+    a: Core,
+    ra: float,
+    a0: float,
+    a1: float,
+    sa: float,
+    b: Core,
+    rb: float,
+    b0: float,
+    b1: float,
+    sb: float,
+) -> tuple[float, tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+    """Exact 3-D signed distance of two rounded prisms (module docstring).
+
+    Returns ``(d, p_a, p_b, n)`` with 3-D witness points and unit normal (from b to a) [m].
+
+    With ``d2`` the footprints' 2-D signed distance and ``g = max(b0 - a1, a0 - b1)`` the signed
+    vertical gap: separated in both -> ``hypot(d2, g)``; in one -> that one; overlapping in both
+    (penetration) -> ``max(d2, g)`` (the cheaper escape, horizontal or vertical). Then subtract the
+    balls' radii ``sa + sb``.
+    """
+    d2, ax, ay, bx, by, nx, ny = footprint_distance(a, ra, b, rb)
+    up = (a0 + a1) >= (b0 + b1)  # a is (mostly) above b
+    g = a0 - b1 if up else b0 - a1
+    if g <= 0.0 and d2 >= g:  # horizontal: overlap in height; witnesses mid-overlap
+        zm = 0.5 * (max(a0, b0) + min(a1, b1))
+        d, pa, pb, n = d2, (ax, ay, zm), (bx, by, zm), (nx, ny, 0.0)
+    else:
+        za, zb = (a0, b1) if up else (a1, b0)
+        sz = 1.0 if up else -1.0
+        if d2 > 0.0 and g > 0.0:
+            d = math.hypot(d2, g)
+            pa, pb = (ax, ay, za), (bx, by, zb)
+            n = (d2 * nx / d, d2 * ny / d, sz * g / d)
+        else:  # footprints overlap, vertical gap or vertical escape is the cheaper one
+            # horizontal witness: a point of the footprint overlap (midpoint of the 2-D witnesses);
+            # the normal is vertical, so the gradient w.r.t. horizontal motion is exactly zero.
+            mx, my = 0.5 * (ax + bx), 0.5 * (ay + by)
+            d, pa, pb, n = g, (mx, my, za), (mx, my, zb), (0.0, 0.0, sz)
+    if sa or sb:
+        d -= sa + sb
+        pa = (pa[0] - sa * n[0], pa[1] - sa * n[1], pa[2] - sa * n[2])
+        pb = (pb[0] + sb * n[0], pb[1] + sb * n[1], pb[2] + sb * n[2])
+    return d, pa, pb, n
+
+
+def contact_slack(a0: float, a1: float, sa: float, b0: float, b1: float, sb: float) -> float:
+    """For two rounded prisms moving only horizontally: the 2-D footprint distance at which they
+    touch, ``inf``-safe: ``s`` if heights overlap, ``sqrt(s^2 - g^2)`` for a gap ``g < s``, and
+    ``-inf`` (never touch) if ``g >= s`` (``s = sa + sb``, ``g`` the vertical gap) [m]."""
+    g = max(b0 - a1, a0 - b1)
+    s = sa + sb
+    if g <= 0.0:
+        return s
+    if g < s:
+        return math.sqrt(s * s - g * g)
+    return -math.inf

@@ -1,0 +1,160 @@
+"""Settings of the MPC planner: the ``[strategy]`` table of the MPC kinds of a scenario.
+
+Every parameter has a default, so ``[strategy] kind = "mpc"`` alone is a valid table. Units are
+given per field. Weights are dimensionless multipliers of squared quantities in the stage cost.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+__all__ = ["MpcSettings"]
+
+
+class MpcSettings(BaseModel):
+    """Horizon, cost weights, limits and solver options of the MPC over the locked modes."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    kind: Literal["mpc", "mpc-osqp", "mpc-ipopt"] = Field(
+        "mpc", description="Strategy kind; 'mpc-osqp' / 'mpc-ipopt' also fix the solver."
+    )
+    solver: Literal["osqp", "ipopt"] = Field(
+        "osqp",
+        description="Backend: 'osqp' (sequential QPs, one per control step in closed loop) or "
+        "'ipopt' (nonlinear programme through CasADi nlpsol). Overridden by kind mpc-osqp/-ipopt.",
+    )
+    horizon: int = Field(20, ge=2, le=400, description="Number of prediction stages H.")
+    step: float = Field(0.1, gt=0.0, le=2.0, description="Prediction step [s].")
+
+    # --- cost -------------------------------------------------------------------------------
+    w_track: float = Field(
+        10.0, ge=0.0, description="Weight on (u_x, u_y) - commanded object velocity, [1/(m/s)^2]."
+    )
+    w_goal: float = Field(
+        0.0,
+        ge=0.0,
+        description="Weight on the object-centre distance to the goal / current waypoint [1/m^2] "
+        "(used only when the scenario gives a goal or waypoints).",
+    )
+    w_internal: float = Field(
+        0.1, ge=0.0, description="Weight on the internal-mode inputs |u^r|^2 + |u^t|^2."
+    )
+    w_rate: float = Field(
+        0.01, ge=0.0, description="Weight on input rates |u_k - u_{k-1}|^2 (all inputs)."
+    )
+    w_heading: float = Field(
+        0.5,
+        ge=0.0,
+        description="Weight on sum_i wrap(phi_i - travel heading)^2, keeps platforms aligned [1/rad^2].",
+    )
+    w_terminal: float = Field(
+        1.0, ge=0.0, description="Multiplier of the heading term at the last stage."
+    )
+    w_slack: float = Field(
+        1000.0,
+        gt=0.0,
+        description="Exact L1 penalty per metre of clearance slack (soft obstacle constraints).",
+    )
+
+    # --- limits ------------------------------------------------------------------------------
+    margin: float = Field(
+        0.0, ge=-0.5, le=5.0, description="Required clearance of every body pair [m]."
+    )
+    mu: float = Field(0.3, gt=0.0, description="Lower bound on every arm's body-frame X_i [m].")
+    alpha_limits: tuple[float, float] = Field(
+        (-3.0, 3.0), description="Bounds on the shoulder joints alpha_i [rad]."
+    )
+    beta_limits: tuple[float, float] = Field(
+        (-3.0, 3.0), description="Bounds on the elbow joints beta_i [rad]."
+    )
+    u_max: float = Field(2.0, gt=0.0, description="Bound on |u_x|, |u_y| [m/s].")
+    u_internal_max: float = Field(
+        3.0, gt=0.0, description="Bound on every |u^r_i| [rad/s] and |u^t_i| [1/s]."
+    )
+    v_max: float = Field(2.0, gt=0.0, description="Bound on every platform speed |v_i| [m/s].")
+    w_max: float = Field(3.0, gt=0.0, description="Bound on every platform turn rate |w_i| [rad/s].")
+    joint_rate_max: float = Field(
+        3.0, gt=0.0, description="Bound on every joint rate |alpha_dot_i|, |beta_dot_i| [rad/s]."
+    )
+
+    # --- clearances --------------------------------------------------------------------------
+    pairs_per_stage: int = Field(
+        8,
+        ge=1,
+        le=200,
+        description="Fixed number K of clearance rows per stage (the K nearest pairs; unused "
+        "rows are padded inactive so the QP sparsity never changes).",
+    )
+    cutoff: float = Field(
+        1.5, gt=0.0, description="Pairs farther than this (plus the margin) are ignored [m]."
+    )
+    robot_pairs: bool = Field(True, description="Include platform-vs-platform pairs.")
+
+    # --- SQP / trust region ------------------------------------------------------------------
+    trust_region: float = Field(
+        0.5, gt=0.0, description="Box trust region on each state change per SQP iteration."
+    )
+    sqp_iterations: int = Field(
+        1,
+        ge=1,
+        le=100,
+        description="SQP iterations per control step (1 = real-time iteration).",
+    )
+    plan_iterations: int = Field(
+        30, ge=1, le=500, description="SQP / outer iterations when planning offline."
+    )
+    tolerance: float = Field(
+        1e-4, gt=0.0, description="Convergence tolerance on the step norm when iterating."
+    )
+
+    # --- OSQP --------------------------------------------------------------------------------
+    osqp_max_iter: int = Field(4000, ge=10, description="OSQP iteration cap per QP.")
+    osqp_eps: float = Field(1e-5, gt=0.0, description="OSQP absolute and relative tolerance.")
+    osqp_rho_interval: int = Field(
+        25, ge=1, description="OSQP adaptive_rho_interval (fixed: deterministic runs)."
+    )
+
+    # --- IPOPT -------------------------------------------------------------------------------
+    ipopt_max_iter: int = Field(100, ge=1, description="IPOPT iteration cap per NLP.")
+    ipopt_tol: float = Field(1e-6, gt=0.0, description="IPOPT convergence tolerance.")
+    ipopt_outer: int = Field(
+        1,
+        ge=1,
+        le=50,
+        description="Re-linearisations of the clearances per control step (IPOPT backend).",
+    )
+
+    # --- failure handling --------------------------------------------------------------------
+    max_fallback_steps: int = Field(
+        5,
+        ge=0,
+        description="Control steps the shifted previous plan may be replayed after failed "
+        "solves before the controller commands a safe stop (all inputs zero).",
+    )
+    max_violation: float = Field(
+        0.05,
+        gt=0.0,
+        description="A solve whose predicted clearance slack or constraint violation exceeds this "
+        "is treated as failed [m].",
+    )
+    seed: int = Field(0, description="Seed of any randomised choice (kept for reproducibility).")
+
+    @model_validator(mode="after")
+    def _check(self) -> MpcSettings:
+        for name in ("alpha_limits", "beta_limits"):
+            lo, hi = getattr(self, name)
+            if not lo < hi:
+                raise ValueError(f"{name} must be (low, high) with low < high, got {(lo, hi)}")
+        if self.kind == "mpc-osqp":
+            object.__setattr__(self, "solver", "osqp")
+        elif self.kind == "mpc-ipopt":
+            object.__setattr__(self, "solver", "ipopt")
+        return self
+
+    @property
+    def backend(self) -> str:
+        """The backend actually used ('osqp' or 'ipopt')."""
+        return self.solver

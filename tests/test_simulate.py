@@ -1,0 +1,124 @@
+"""Closed-loop simulator: grasp keeping, grasp-shape control, the swing, recorded failures."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from npd_mpc import ConstantInput, Controller, FunctionController, Team, simulate
+
+THESIS_Q0 = np.array(
+    [
+        [-1.5622, 0.2469, 0.0, 0.6, -1.0],
+        [-1.9952, -0.5031, 0.0, 0.6, -1.0],
+        [-1.1292, -0.5031, 0.0, 0.6, -1.0],
+    ]
+).reshape(-1)
+
+
+def _thesis_team() -> Team:
+    return Team([(1.0, 0.8)] * 3)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_grasp_is_kept_over_twenty_seconds_with_internal_motion(seed: int) -> None:
+    """u_x = 1 and random (smooth, bounded) internal-mode inputs: |h(q) - h(q0)| < 1e-9 m."""
+    team = _thesis_team()
+    rng = np.random.default_rng(seed)
+    amp = rng.uniform(0.05, 0.3, 6)
+    freq = rng.uniform(0.3, 1.5, 6)
+
+    def u(t: float, q: np.ndarray) -> np.ndarray:
+        return np.r_[1.0, 0.0, amp * np.sin(freq * t)]
+
+    res = simulate(team, THESIS_Q0, FunctionController(u), 20.0, dt=0.01, control_period=0.05)
+    assert res.completed, res.reason
+    assert res.final_time == pytest.approx(20.0)
+    assert np.max(res.grasp_error) < 1e-9
+    assert np.ptp(res.q[:, 3]) > 0.1  # the internal modes really moved the arms
+
+
+def test_grasp_control_never_increases_the_grasp_error() -> None:
+    team = _thesis_team()
+    q0 = THESIS_Q0.copy()
+    q0[2::5] = [0.3, -0.4, 0.9]  # non-parallel headings: a generic shape mode
+    h_d = team.grasp_map(q0)
+    rng = np.random.default_rng(3)
+    q_pert = q0 + rng.normal(scale=0.05, size=q0.shape)
+    res = simulate(
+        team,
+        q_pert,
+        ConstantInput([0.3, 0.1, 0.05, -0.05, 0.02, 0.0, 0.0, 0.0]),
+        5.0,
+        dt=0.01,
+        grasp_gain=2.0,
+        h_d=h_d,
+    )
+    assert res.completed, res.reason
+    err = res.grasp_error
+    assert err[-1] < err[0]  # it decreased ...
+    assert np.all(np.diff(err) <= 1e-12)  # ... and never increased (RK4 error far below 1e-12 m)
+
+
+def test_swing_turns_a_platform_with_x_negative_to_pi() -> None:
+    """Thesis Fig. 3.3: with u_x = 1 and X_i < 0, phi_i -> pi (phi = 0 is unstable there)."""
+    team = _thesis_team()
+    q0 = THESIS_Q0.copy()
+    q0[3] = 2.6  # robot 0: X = cos(2.6) + 0.8 cos(1.6) < 0
+    q0[2] = 0.05
+    assert team.arm_body(q0)[0, 0] < 0
+    res = simulate(team, q0, ConstantInput(np.r_[1.0, np.zeros(7)]), 15.0)
+    assert res.completed, res.reason
+    assert abs(res.q[-1, 2] - np.pi) < 1e-3  # [rad]
+    assert np.all(np.abs(res.q[-1, [7, 12]]) < 1e-3)  # the others (X > 0) stay at 0
+
+
+def test_singularity_stops_the_run_with_a_recorded_reason() -> None:
+    team = _thesis_team()
+    # u^t on robot 0 drives beta with beta_dot = -X u^t: push X through zero
+    res = simulate(team, THESIS_Q0, ConstantInput([0, 0, 0, 0, 0, 2.0, 0, 0]), 10.0)
+    assert res.status == "singularity"
+    assert "robot 0" in res.reason
+    assert res.final_time < 10.0
+    assert np.abs(res.X[-1, 0]) < 1e-3 + 1e-2  # stopped at the step that crossed the tolerance
+
+
+class _Raising(Controller):
+    name = "raising"
+
+    def __call__(self, t: float, q: np.ndarray) -> np.ndarray:
+        if t > 0.5:
+            raise RuntimeError("solver exploded")
+        return np.r_[1.0, np.zeros(7)]
+
+
+def test_a_failing_controller_is_recorded_and_the_run_kept() -> None:
+    res = simulate(_thesis_team(), THESIS_Q0, _Raising(), 2.0)
+    assert res.status == "controller_error"
+    assert "solver exploded" in res.reason
+    assert 0.5 <= res.final_time <= 0.6
+    assert len(res.t) == len(res.q) == len(res.u) == len(res.grasp_error) == len(res.X)
+
+
+def test_non_finite_inputs_are_recorded() -> None:
+    res = simulate(_thesis_team(), THESIS_Q0, ConstantInput(np.r_[np.nan, np.zeros(7)]), 1.0)
+    assert res.status == "controller_error" and "finite" in res.reason
+
+
+def test_csv_has_one_row_per_control_period(tmp_path) -> None:
+    team = _thesis_team()
+    res = simulate(
+        team, THESIS_Q0, ConstantInput(np.r_[1.0, np.zeros(7)]), 1.0, control_period=0.05
+    )
+    path = res.to_csv(tmp_path / "trajectory.csv")
+    with path.open() as fh:
+        rows = list(csv.reader(fh))
+    header = rows[0]
+    assert header[:6] == ["t", "x1", "y1", "phi1", "alpha1", "beta1"]
+    assert header[-8:] == ["ux", "uy", "ur1", "ur2", "ur3", "ut1", "ut2", "ut3"]
+    assert len(header) == 1 + 15 + 8
+    assert len(rows) - 1 == 21  # t = 0, 0.05, ..., 1.0
+    assert float(rows[-1][0]) == pytest.approx(1.0)
+    assert float(rows[3][1]) == pytest.approx(res.q[10, 0])  # t = 0.10 s is step 10
