@@ -3,21 +3,24 @@ heights, FCL broad phase, exact signed distances with witness points, normals an
 q and the reduced state z, and the time of first contact of a rigidly translating formation.
 
 Submodules: :mod:`.shapes` (validated dataclasses), :mod:`.analytic` (exact 2-D-plus-height signed
-distances), :mod:`.world` (:class:`World`, :class:`Clearances`).
+distances, the fallback used instead of FCL's narrow phase), :mod:`.bounds` (mid-phase bounds and
+time-to-contact search), :mod:`.broadphase` (FCL AABB trees), :mod:`.clearances` (the result type),
+:mod:`.world` (:class:`World`).
 """
 
 from __future__ import annotations
 
+from .clearances import KINDS, Clearances
 from .shapes import (
     BoxObstacle,
     CylinderObstacle,
-    Obstacle,
     ObjectGeometry,
+    Obstacle,
     PolygonObstacle,
     RobotGeometry,
     TeamGeometry,
 )
-from .world import KINDS, Clearances, World
+from .world import World
 
 __all__ = [
     "KINDS",

@@ -51,37 +51,113 @@ def _edges(core: Core) -> list[tuple[float, float, float, float]]:
 
 
 def _closest_disjoint(a: Core, b: Core) -> tuple[float, float, float, float, float]:
-    """Distance and witness points (ax, ay, bx, by) of two disjoint convex cores."""
+    """Distance and witness points (ax, ay, bx, by) of two disjoint convex cores.
+
+    Brute force over vertex-edge pairs (both ways), with the point-segment projection inlined."""
     best = math.inf
     wa = wb = (0.0, 0.0)
-    eb = _edges(b)
-    ea = _edges(a)
-    for px, py in a:
-        if eb:
-            for sx, sy, tx, ty in eb:
-                d2, cx, cy = _seg_point(px, py, sx, sy, tx, ty)
+    for p, q, flip in ((a, b, False), (b, a, True)):
+        edges = _edges(q)
+        if not edges:
+            if flip:
+                continue  # point-point already covered by the first pass
+            for px, py in p:
+                for qx, qy in q:
+                    d2 = (px - qx) ** 2 + (py - qy) ** 2
+                    if d2 < best:
+                        best, wa, wb = d2, (px, py), (qx, qy)
+            continue
+        for sx, sy, tx, ty in edges:
+            ex, ey = tx - sx, ty - sy
+            ee = ex * ex + ey * ey
+            inv = 1.0 / ee if ee > 0.0 else 0.0
+            for px, py in p:
+                u = ((px - sx) * ex + (py - sy) * ey) * inv
+                if u <= 0.0:
+                    cx, cy = sx, sy
+                elif u >= 1.0:
+                    cx, cy = tx, ty
+                else:
+                    cx, cy = sx + u * ex, sy + u * ey
+                d2 = (px - cx) ** 2 + (py - cy) ** 2
                 if d2 < best:
-                    best, wa, wb = d2, (px, py), (cx, cy)
-        else:
-            for qx, qy in b:
-                d2 = (px - qx) ** 2 + (py - qy) ** 2
-                if d2 < best:
-                    best, wa, wb = d2, (px, py), (qx, qy)
-    for qx, qy in b:
-        for sx, sy, tx, ty in ea:
-            d2, cx, cy = _seg_point(qx, qy, sx, sy, tx, ty)
-            if d2 < best:
-                best, wa, wb = d2, (cx, cy), (qx, qy)
+                    best = d2
+                    if flip:
+                        wa, wb = (cx, cy), (px, py)
+                    else:
+                        wa, wb = (px, py), (cx, cy)
     return math.sqrt(best), wa[0], wa[1], wb[0], wb[1]
 
 
-def core_distance(a: Core, b: Core) -> tuple[float, float, float, float, float, float, float]:
+def _point_polygon(p: Point2, poly: Core, sign: float) -> tuple:
+    """Point p vs CCW polygon: (d, px, py, wx, wy, nx, ny), n from polygon to point times sign."""
+    px, py = p
+    k = len(poly)
+    inside = True
+    best_pen, best_e = math.inf, 0
+    for i in range(k):
+        x0, y0 = poly[i]
+        x1, y1 = poly[(i + 1) % k]
+        ex, ey = x1 - x0, y1 - y0
+        # signed distance of p beyond the edge's line (positive = outside)
+        h = (ey * (px - x0) - ex * (py - y0)) / math.hypot(ex, ey)
+        if h > 0.0:
+            inside = False
+            break
+        if -h < best_pen:
+            best_pen, best_e = -h, i
+    if inside:
+        x0, y0 = poly[best_e]
+        x1, y1 = poly[(best_e + 1) % k]
+        ex, ey = x1 - x0, y1 - y0
+        inv = 1.0 / math.hypot(ex, ey)
+        ux, uy = ey * inv, -ex * inv
+        wx, wy = px + best_pen * ux, py + best_pen * uy
+        # the point leaves through the nearest edge: moving it along +u increases d
+        return -best_pen, px, py, wx, wy, sign * ux, sign * uy
+    d2, wx, wy, near = math.inf, px, py, 0
+    for i in range(k):
+        x0, y0 = poly[i]
+        x1, y1 = poly[(i + 1) % k]
+        e2, cx, cy = _seg_point(px, py, x0, y0, x1, y1)
+        if e2 < d2:
+            d2, wx, wy, near = e2, cx, cy, i
+    d = math.sqrt(d2)
+    if d > 1e-12:
+        return d, px, py, wx, wy, sign * (px - wx) / d, sign * (py - wy) / d
+    x0, y0 = poly[near]
+    x1, y1 = poly[(near + 1) % k]
+    inv = 1.0 / math.hypot(x1 - x0, y1 - y0)
+    return d, px, py, wx, wy, sign * (y1 - y0) * inv, sign * (x0 - x1) * inv
+
+
+def core_distance(
+    a: Core, b: Core, disjoint: bool = False
+) -> tuple[float, float, float, float, float, float, float]:
     """Signed distance of two convex 2-D cores with witnesses and normal.
+
+    ``disjoint=True`` is a promise (e.g. from bounding circles) that the cores are a positive
+    distance apart; it skips the penetration (separating-axis) pass.
 
     Returns ``(d, ax, ay, bx, by, nx, ny)`` [m]; ``a - b = d n``, ``n`` unit, from ``b`` to ``a``.
     Penetration depth is exact (separating-axis test over both cores' edge normals, which are the
     edge normals of the Minkowski difference).
     """
+    ka, kb = len(a), len(b)
+    if ka == 1 and kb == 1:  # point-point (cylinder-cylinder)
+        (ax, ay), (bx, by) = a[0], b[0]
+        d = math.hypot(ax - bx, ay - by)
+        if d > 1e-12:
+            return d, ax, ay, bx, by, (ax - bx) / d, (ay - by) / d
+        return d, ax, ay, bx, by, 1.0, 0.0
+    if ka == 1 and kb >= 3:
+        return _point_polygon(a[0], b, 1.0)
+    if kb == 1 and ka >= 3:
+        d, bx, by, ax, ay, nx, ny = _point_polygon(b[0], a, -1.0)
+        return d, ax, ay, bx, by, nx, ny
+    if disjoint:
+        d, ax, ay, bx, by = _closest_disjoint(a, b)
+        return d, ax, ay, bx, by, (ax - bx) / d, (ay - by) / d
     # Separating-axis pass: h_M(m) = h_A(m) + h_B(-m) over the outward edge normals of both cores.
     best = math.inf
     best_sep = -math.inf
@@ -140,12 +216,54 @@ def core_distance(a: Core, b: Core) -> tuple[float, float, float, float, float, 
     return d, ax, ay, bx, by, sep_n[0], sep_n[1]
 
 
+def _project(core: Core, r: float, px: float, py: float) -> tuple[float, float, float]:
+    """Projection of p onto the footprint core (+) D(r): (x, y, distance moved)."""
+    k = len(core)
+    if k >= 3:
+        inside = True
+        for i in range(k):
+            x0, y0 = core[i]
+            x1, y1 = core[(i + 1) % k]
+            if (x1 - x0) * (py - y0) - (y1 - y0) * (px - x0) < 0.0:
+                inside = False
+                break
+        if inside:
+            return px, py, 0.0
+    if k == 1:
+        cx, cy = core[0]
+        d2 = (px - cx) ** 2 + (py - cy) ** 2
+    else:
+        d2, cx, cy = math.inf, px, py
+        for sx, sy, tx, ty in _edges(core):
+            e2, ex, ey = _seg_point(px, py, sx, sy, tx, ty)
+            if e2 < d2:
+                d2, cx, cy = e2, ex, ey
+    d = math.sqrt(d2)
+    if d <= r:
+        return px, py, 0.0
+    f = r / d
+    return cx + f * (px - cx), cy + f * (py - cy), d - r
+
+
+def common_point(
+    a: Core, ra: float, b: Core, rb: float, x: float, y: float, iters: int = 200
+) -> tuple[float, float]:
+    """A point of the (non-empty) intersection of two convex footprints, by alternating
+    projections from (x, y) [m]; stops when both projections move it by < 1e-13 m."""
+    for _ in range(iters):
+        x, y, m1 = _project(a, ra, x, y)
+        x, y, m2 = _project(b, rb, x, y)
+        if m1 < 1e-13 and m2 < 1e-13:
+            break
+    return x, y
+
+
 def footprint_distance(
-    a: Core, ra: float, b: Core, rb: float
+    a: Core, ra: float, b: Core, rb: float, disjoint: bool = False
 ) -> tuple[float, float, float, float, float, float, float]:
     """Signed distance of 2-D footprints ``a (+) D(ra)`` and ``b (+) D(rb)`` (same return as
     :func:`core_distance`, witnesses on the rounded boundaries)."""
-    d, ax, ay, bx, by, nx, ny = core_distance(a, b)
+    d, ax, ay, bx, by, nx, ny = core_distance(a, b, disjoint)
     return d - ra - rb, ax - ra * nx, ay - ra * ny, bx + rb * nx, by + rb * ny, nx, ny
 
 
@@ -160,8 +278,14 @@ def prism_distance(
     b0: float,
     b1: float,
     sb: float,
-) -> tuple[float, tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]:
+    disjoint: bool = False,
+) -> tuple[
+    float, tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]
+]:
     """Exact 3-D signed distance of two rounded prisms (module docstring).
+
+    ``disjoint=True`` promises that the 2-D cores are a positive distance apart (skips the
+    penetration pass; see :func:`core_distance`).
 
     Returns ``(d, p_a, p_b, n)`` with 3-D witness points and unit normal (from b to a) [m].
 
@@ -170,7 +294,7 @@ def prism_distance(
     (penetration) -> ``max(d2, g)`` (the cheaper escape, horizontal or vertical). Then subtract the
     balls' radii ``sa + sb``.
     """
-    d2, ax, ay, bx, by, nx, ny = footprint_distance(a, ra, b, rb)
+    d2, ax, ay, bx, by, nx, ny = footprint_distance(a, ra, b, rb, disjoint)
     up = (a0 + a1) >= (b0 + b1)  # a is (mostly) above b
     g = a0 - b1 if up else b0 - a1
     if g <= 0.0 and d2 >= g:  # horizontal: overlap in height; witnesses mid-overlap
@@ -184,9 +308,9 @@ def prism_distance(
             pa, pb = (ax, ay, za), (bx, by, zb)
             n = (d2 * nx / d, d2 * ny / d, sz * g / d)
         else:  # footprints overlap, vertical gap or vertical escape is the cheaper one
-            # horizontal witness: a point of the footprint overlap (midpoint of the 2-D witnesses);
-            # the normal is vertical, so the gradient w.r.t. horizontal motion is exactly zero.
-            mx, my = 0.5 * (ax + bx), 0.5 * (ay + by)
+            # horizontal witness: a point of the footprints' overlap. The normal is vertical, so the
+            # gradient w.r.t. horizontal motion is exactly zero whichever point is chosen.
+            mx, my = common_point(a, ra, b, rb, 0.5 * (ax + bx), 0.5 * (ay + by))
             d, pa, pb, n = g, (mx, my, za), (mx, my, zb), (0.0, 0.0, sz)
     if sa or sb:
         d -= sa + sb

@@ -44,7 +44,9 @@ def _vec2(owner: str, name: str, value: ArrayLike) -> tuple[float, float]:
     try:
         arr = np.asarray(value, dtype=float)
     except (TypeError, ValueError) as e:
-        raise GeometryError(f"{owner}: {name} must be an (x, y) pair of numbers, got {value!r}") from e
+        raise GeometryError(
+            f"{owner}: {name} must be an (x, y) pair of numbers, got {value!r}"
+        ) from e
     if arr.shape != (2,):
         raise GeometryError(f"{owner}: {name} must be an (x, y) pair, got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
@@ -93,11 +95,13 @@ class RobotGeometry:
     def __post_init__(self) -> None:
         who = "RobotGeometry"
         if self.platform_shape not in ("cylinder", "box"):
-            raise GeometryError(f"{who}: platform_shape must be 'cylinder' or 'box', got "
-                                f"{self.platform_shape!r}")
+            raise GeometryError(
+                f"{who}: platform_shape must be 'cylinder' or 'box', got {self.platform_shape!r}"
+            )
         if self.link_shape not in ("capsule", "box"):
-            raise GeometryError(f"{who}: link_shape must be 'capsule' or 'box', got "
-                                f"{self.link_shape!r}")
+            raise GeometryError(
+                f"{who}: link_shape must be 'capsule' or 'box', got {self.link_shape!r}"
+            )
         _positive(who, "platform_radius", self.platform_radius)
         size = _vec2(who, "platform_size", self.platform_size)
         _positive(who, "platform_size[0] (length)", size[0])
@@ -107,8 +111,10 @@ class RobotGeometry:
         _positive(who, "link_radius", self.link_radius)
         _finite(who, "arm_height", self.arm_height)
         if self.arm_height - self.link_radius < 0.0:
-            raise GeometryError(f"{who}: the arm links (arm_height {self.arm_height} m, radius "
-                                f"{self.link_radius} m) would go below the floor z = 0")
+            raise GeometryError(
+                f"{who}: the arm links (arm_height {self.arm_height} m, radius "
+                f"{self.link_radius} m) would go below the floor z = 0"
+            )
 
 
 @dataclass(frozen=True)
@@ -152,7 +158,9 @@ class TeamGeometry:
     def __post_init__(self) -> None:
         robots = tuple(self.robots)
         if not robots or not all(isinstance(r, RobotGeometry) for r in robots):
-            raise GeometryError("TeamGeometry: robots must be a non-empty sequence of RobotGeometry")
+            raise GeometryError(
+                "TeamGeometry: robots must be a non-empty sequence of RobotGeometry"
+            )
         object.__setattr__(self, "robots", robots)
         if self.object is not None and not isinstance(self.object, ObjectGeometry):
             raise GeometryError("TeamGeometry: object must be an ObjectGeometry or None")
@@ -277,8 +285,9 @@ class PolygonObstacle(_Obstacle):
             for j in range(i + 1, k):
                 if np.linalg.norm(v[i] - v[j]) <= 1e-9 * scale:
                     raise GeometryError(f"{who}: vertices {i} and {j} are repeated ({tuple(v[i])})")
-        e = np.roll(v, -1, axis=0) - v
-        cross = e[:, 0] * np.roll(e, -1, axis=0)[:, 1] - e[:, 1] * np.roll(e, -1, axis=0)[:, 0]
+        edges = np.roll(v, -1, axis=0) - v
+        nxt = np.roll(edges, -1, axis=0)
+        cross = edges[:, 0] * nxt[:, 1] - edges[:, 1] * nxt[:, 0]
         tol = 1e-12 * scale * scale
         if np.all(cross < -tol):
             v = v[::-1].copy()
@@ -290,7 +299,7 @@ class PolygonObstacle(_Obstacle):
                 + ("collinear (remove that vertex)" if abs(cross[bad]) <= tol else "reflex")
             )
         # total turning of a simple convex polygon is exactly one revolution
-        ang = np.arctan2(e[:, 1], e[:, 0])
+        ang = np.arctan2(edges[:, 1], edges[:, 0])
         turn = np.mod(np.diff(np.concatenate([ang, ang[:1]])) + np.pi, 2 * np.pi) - np.pi
         if abs(abs(turn.sum()) - 2 * np.pi) > 1e-6:
             raise GeometryError(f"{who}: the vertices wind more than once (self-intersecting)")

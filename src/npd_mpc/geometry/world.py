@@ -1,35 +1,46 @@
 """The world: the team's bodies and the obstacles, clearances, gradients and time to contact.
 
-Broad phase: python-fcl's ``DynamicAABBTreeCollisionManager``. Every robot body is an FCL object
-(cylinder / box platform, capsule / box links, cylinder / box object) moved to the current pose, and
-every obstacle is registered as its AABB inflated by the requested cut-off, so the AABB tree reports
-a superset of the pairs closer than the cut-off and far pairs cost nothing.
+Broad phase: python-fcl's ``DynamicAABBTreeCollisionManager``, manager against manager. Every robot
+body is an FCL object with its real shape (cylinder / box platform, capsule / box links, cylinder /
+box object) moved to the current pose, and every obstacle is registered as its AABB inflated by the
+requested cut-off, so the AABB trees report a superset of the pairs closer than the cut-off and far
+pairs cost nothing. A mid phase (bounding circle + height interval lower bound per pair) then drops
+most remaining candidates before the exact narrow phase.
 
-Narrow phase: the exact 2-D-plus-height computation of :mod:`.analytic`, NOT FCL's distance. Reason
-(measured on thousands of random poses, see tests/test_geometry.py and the report): python-fcl 0.7
-(both GST_LIBCCD and GST_INDEP) returns distances off by up to ~1e-4 m whenever a curved shape
-(cylinder, capsule) is involved (GJK stops at its internal tolerance, which python-fcl does not
-expose), and penetration depths off by ~1e-6 m (EPA tolerance); only polytope pairs (box / convex
-mesh) are exact. All bodies here are vertical extrusions, so the analytic form is exact for every
-pair and also gives a well-defined unit normal when the witness points coincide (touching), which
-FCL's nearest points cannot. The tests cross-check it against FCL (exact pairs), closed forms and
-shapely.
+Narrow phase: the exact 2-D-plus-height computation of :mod:`.analytic`, NOT FCL's distance.
+Why (measured with python-fcl 0.7.0.11 on thousands of random poses; see tests/test_geometry.py):
+
+- Curved shapes (cylinder, capsule): distances off by ~1e-5..4e-4 m (GJK stops at an internal
+  tolerance python-fcl does not expose), penetration depths by ~1e-6 m (EPA tolerance).
+- Box vs cylinder with coplanar bottoms/tops (exactly a platform on the floor next to a floor-standing
+  obstacle): occasionally grossly wrong, e.g. 1.662 m reported for a true 1.327 m, with witness
+  points on the bottom of one shape and the top of the other; the same pair with the arguments
+  swapped is right, and a convex-mesh box fails the same way (``test_fcl_box_cylinder_regression``).
+  The error is an overestimate, i.e. in the unsafe direction.
+- ``gjk_solver_type`` (GST_LIBCCD vs GST_INDEP) makes no difference: python-fcl 0.7 returns
+  bit-identical distances for both.
+- Polytope pairs (box / convex mesh) are exact (1e-15), and |p1 - p2| always equals FCL's own |d|.
+
+All bodies here are vertical extrusions, so the analytic form is exact for every pair (checked
+against closed forms, shapely, and FCL where FCL is exact), and it also gives a well-defined unit
+normal when the witness points coincide (touching), which FCL's nearest points cannot.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
-import fcl
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import GeometryError
 from ..team import DOF_PER_ROBOT, Team
-from .analytic import contact_slack, footprint_distance, prism_distance
+from .analytic import contact_slack, prism_distance
+from .bounds import bounds, circle_entry, cores_apart, first_contact, lower_bound
+from .broadphase import FclBroadPhase
+from .clearances import Clearances
 from .shapes import (
     BoxObstacle,
     CylinderObstacle,
@@ -40,64 +51,8 @@ from .shapes import (
 )
 
 FloatArray = NDArray[np.float64]
-
-#: Body kinds, in the order of :attr:`World.bodies` for each robot.
-KINDS = ("platform", "link1", "link2", "object")
-_H = math.sqrt(0.5)
-
-
-@dataclass
-class Clearances:
-    """Signed distances over body pairs (arrays of length P, one entry per pair).
-
-    Attributes
-    ----------
-    distance:
-        Signed distance [m]; negative = penetration depth.
-    kind:
-        Body kind of the robot side: ``"platform"``, ``"link1"``, ``"link2"`` or ``"object"``.
-    robot:
-        Robot index of the body (-1 for the object).
-    other:
-        Obstacle index, or the other robot's index for platform pairs.
-    is_robot_pair:
-        True for platform-platform pairs.
-    p_body, p_other:
-        Witness points (P, 3) [m] on the body and on the other; ``p_body - p_other = distance *
-        normal``.
-    normal:
-        Unit normal (P, 3) pointing from the other to the body (moving the body along it increases
-        the distance).
-    grad_q:
-        d(distance)/dq, (P, 5N), or None if gradients were not requested.
-    grad_z:
-        d(distance)/dz, (P, 2+3N) (from :meth:`World.clearances_z`), else None.
-    """
-
-    distance: FloatArray
-    kind: NDArray[np.str_]
-    robot: NDArray[np.int_]
-    other: NDArray[np.int_]
-    is_robot_pair: NDArray[np.bool_]
-    p_body: FloatArray
-    p_other: FloatArray
-    normal: FloatArray
-    grad_q: FloatArray | None = None
-    grad_z: FloatArray | None = None
-
-    def __len__(self) -> int:
-        return int(self.distance.shape[0])
-
-    @property
-    def min(self) -> float:
-        """Smallest signed distance [m] (inf if there is no pair)."""
-        return float(self.distance.min()) if len(self) else math.inf
-
-    def argmin(self) -> int:
-        """Index of the closest pair; raises ValueError if there is no pair."""
-        if not len(self):
-            raise ValueError("no pairs: nothing within the cut-off (min is inf)")
-        return int(np.argmin(self.distance))
+#: A rounded prism (see :mod:`.analytic`): (core vertices, disc radius, z0, z1, ball radius).
+Prism = tuple[list, float, float, float, float]
 
 
 class World:
@@ -139,38 +94,19 @@ class World:
         self._l1 = [float(v) for v in team.l1]
         self._l2 = [float(v) for v in team.l2]
         self._moving = any(o.velocity != (0.0, 0.0) for o in obs)
-        # bodies: (kind, robot); FCL objects for the broad phase
+        # bodies: (kind, robot), in the order of every per-pair array
         self.bodies: list[tuple[str, int]] = []
-        self._fcl_bodies: list[Any] = []
-        for i, rg in enumerate(geometry.robots):
-            if rg.platform_shape == "cylinder":
-                g: Any = fcl.Cylinder(rg.platform_radius, rg.platform_height)
-            else:
-                g = fcl.Box(rg.platform_size[0], rg.platform_size[1], rg.platform_height)
-            self.bodies.append(("platform", i))
-            self._fcl_bodies.append(fcl.CollisionObject(g))
-            for kind, ll in (("link1", self._l1[i]), ("link2", self._l2[i])):
-                if rg.link_shape == "capsule":
-                    g = fcl.Capsule(rg.link_radius, ll)
-                else:
-                    g = fcl.Box(ll, 2 * rg.link_radius, 2 * rg.link_radius)
-                self.bodies.append((kind, i))
-                self._fcl_bodies.append(fcl.CollisionObject(g))
-        og = geometry.object
-        if og is not None:
-            h = og.top - og.bottom
-            g = fcl.Cylinder(og.radius, h) if og.shape == "cylinder" else fcl.Box(*og.size, h)
+        for i in range(self._n):
+            self.bodies += [("platform", i), ("link1", i), ("link2", i)]
+        if geometry.object is not None:
             self.bodies.append(("object", -1))
-            self._fcl_bodies.append(fcl.CollisionObject(g))
-        self._body_keys: dict[tuple, list[int]] = {}
-        self._body_manager: Any = None
-        self._obs_manager: Any = None
-        self._obs_proxies: list[Any] = []
-        self._obs_keys: dict[tuple, list[int]] = {}
-        self._proxy_margin: float | None = None
-        self._proxy_t: float | None = None
+        #: The FCL broad phase (body objects and inflated obstacle proxies).
+        self.broadphase = FclBroadPhase(geometry, list(zip(self._l1, self._l2)))
+        self._platform_idx = [b for b, (kind, _) in enumerate(self.bodies) if kind == "platform"]
         self._obs_cache_t: float | None = None
-        self._obs_cache: list[tuple] = []
+        self._obs_cache: list[Prism] = []
+        self._obs_bounds: list[tuple] | None = None
+        self._obs_bounds_t: float | None = None
 
     # ------------------------------------------------------------------ validation & kinematics
     def _check_q(self, q: ArrayLike) -> FloatArray:
@@ -201,9 +137,9 @@ class World:
             out.append(((x, y), (ex, ey), (px, py), phi, a1, a2))
         return out
 
-    def _body_shapes(self, kin: list[tuple]) -> list[tuple]:
+    def _body_shapes(self, kin: list[tuple]) -> list[Prism]:
         """Rounded-prism description (core, r2, z0, z1, s3) of every body, in ``bodies`` order."""
-        shapes = []
+        shapes: list[Prism] = []
         for i, rg in enumerate(self.geometry.robots):
             c, e, ee, phi, a1, a2 = kin[i]
             if rg.platform_shape == "cylinder":
@@ -224,14 +160,15 @@ class World:
             if og.shape == "cylinder":
                 shapes.append(([pc], og.radius, og.bottom, og.top, 0.0))
             else:
-                shapes.append((rectangle(pc, og.size[0], og.size[1], og.yaw), 0.0, og.bottom,
-                               og.top, 0.0))
+                shapes.append(
+                    (rectangle(pc, og.size[0], og.size[1], og.yaw), 0.0, og.bottom, og.top, 0.0)
+                )
         return shapes
 
     def _centroid(self, kin: list[tuple]) -> tuple[float, float]:
         return (sum(k[2][0] for k in kin) / self._n, sum(k[2][1] for k in kin) / self._n)
 
-    def _obstacle_shapes(self, t: float) -> list[tuple]:
+    def _obstacle_shapes(self, t: float) -> list[Prism]:
         """(core, r2, z0, z1, 0.0) of every obstacle at time ``t`` (cached per t)."""
         if self._obs_cache_t is None or (self._moving and t != self._obs_cache_t):
             self._obs_cache = []
@@ -241,92 +178,11 @@ class World:
             self._obs_cache_t = t
         return self._obs_cache
 
-    # ------------------------------------------------------------------ broad phase (FCL)
-    def _update_fcl_bodies(self, kin: list[tuple], shapes: list[tuple]) -> None:
-        b = 0
-        for i, rg in enumerate(self.geometry.robots):
-            c, e, ee, phi, a1, a2 = kin[i]
-            o = self._fcl_bodies[b]
-            o.setTranslation(np.array([c[0], c[1], 0.5 * rg.platform_height]))
-            if rg.platform_shape == "box":
-                o.setQuatRotation(np.array([math.cos(phi / 2), 0.0, 0.0, math.sin(phi / 2)]))
-            for k, (p0, p1, ang) in enumerate(((c, e, a1), (e, ee, a2))):
-                o = self._fcl_bodies[b + 1 + k]
-                o.setTranslation(
-                    np.array([0.5 * (p0[0] + p1[0]), 0.5 * (p0[1] + p1[1]), rg.arm_height])
-                )
-                cs, sn = math.cos(ang / 2), math.sin(ang / 2)
-                if rg.link_shape == "capsule":  # FCL capsule axis z -> horizontal at angle ang
-                    o.setQuatRotation(np.array([_H * cs, -_H * sn, _H * cs, _H * sn]))
-                else:
-                    o.setQuatRotation(np.array([cs, 0.0, 0.0, sn]))
-            b += 3
-        og = self.geometry.object
-        if og is not None:
-            pc = self._centroid(kin)
-            o = self._fcl_bodies[b]
-            o.setTranslation(np.array([pc[0], pc[1], 0.5 * (og.bottom + og.top)]))
-            if og.shape == "box":
-                o.setQuatRotation(np.array([math.cos(og.yaw / 2), 0, 0, math.sin(og.yaw / 2)]))
-        self._body_keys = {}
-        for j, o in enumerate(self._fcl_bodies):
-            self._body_keys.setdefault(tuple(o.getTranslation()), []).append(j)
-        if self._body_manager is None:
-            self._body_manager = fcl.DynamicAABBTreeCollisionManager()
-            self._body_manager.registerObjects(self._fcl_bodies)
-            self._body_manager.setup()
-        else:
-            self._body_manager.update()
-
-    def _update_obstacle_proxies(self, margin: float, t: float) -> None:
-        """Obstacles as boxes = their AABB at time t inflated by ``margin`` on every side."""
-        rebuild = self._proxy_margin != margin
-        if not rebuild and (self._proxy_t == t or not self._moving):
-            return
-        shapes = self._obstacle_shapes(t)
-        if rebuild:
-            self._obs_proxies = []
-        for k, (core, r2, z0, z1, _) in enumerate(shapes):
-            xs = [p[0] for p in core]
-            ys = [p[1] for p in core]
-            lo = (min(xs) - r2 - margin, min(ys) - r2 - margin, z0 - margin)
-            hi = (max(xs) + r2 + margin, max(ys) + r2 + margin, z1 + margin)
-            centre = np.array([(lo[j] + hi[j]) / 2 for j in range(3)])
-            if rebuild:
-                g = fcl.Box(*(hi[j] - lo[j] for j in range(3)))
-                self._obs_proxies.append(fcl.CollisionObject(g, fcl.Transform(centre)))
-            else:
-                self._obs_proxies[k].setTranslation(centre)
-        self._obs_keys = {}
-        for k, o in enumerate(self._obs_proxies):
-            self._obs_keys.setdefault(tuple(o.getTranslation()), []).append(k)
-        if rebuild:
-            self._obs_manager = fcl.DynamicAABBTreeCollisionManager()
-            self._obs_manager.registerObjects(self._obs_proxies)
-            self._obs_manager.setup()
-        else:
-            self._obs_manager.update()
-        self._proxy_margin, self._proxy_t = margin, t
-
-    def _candidates(self, margin: float, t: float) -> list[tuple[int, int]]:
-        """(body, obstacle) pairs whose AABBs are within ``margin`` (FCL AABB tree)."""
-        self._update_obstacle_proxies(margin, t)
-        found: set[tuple[int, int]] = set()
-        bkeys, okeys = self._body_keys, self._obs_keys
-
-        # python-fcl hands the callback fresh wrapper objects, so pairs are identified by the
-        # objects' translations (distinct per object in practice; equal ones only enlarge the set).
-        def callback(o1: Any, o2: Any, _: Any) -> bool:
-            k1, k2 = tuple(o1.getTranslation()), tuple(o2.getTranslation())
-            if k1 in okeys and k2 in bkeys:
-                k1, k2 = k2, k1
-            for b in bkeys.get(k1, ()):
-                for o in okeys.get(k2, ()):
-                    found.add((b, o))
-            return False
-
-        self._body_manager.collide(self._obs_manager, None, callback)
-        return sorted(found)
+    def _obstacle_bounds(self, t: float) -> list[tuple]:
+        if self._obs_bounds_t != t or self._obs_bounds is None:
+            self._obs_bounds = bounds(self._obstacle_shapes(t))
+            self._obs_bounds_t = t
+        return self._obs_bounds
 
     # ------------------------------------------------------------------ gradients
     def _grad_row(
@@ -386,19 +242,26 @@ class World:
             if math.isnan(cutoff):
                 raise GeometryError("cutoff must be a number [m] or None, got NaN")
             if obs:
-                self._update_fcl_bodies(kin, shapes)
-                pairs = self._candidates(max(cutoff, 0.0) + 1e-6, t)
+                bp = self.broadphase
+                bp.update_bodies(kin, self._centroid(kin))
+                bp.update_obstacles(obs, max(cutoff, 0.0) + 1e-6, t, self._moving)
+                pairs = bp.candidates()
             else:
                 pairs = []
         rows: list[tuple] = []
+        bb, ob = bounds(shapes), self._obstacle_bounds(t)
+        if cutoff is not None:  # mid phase: bounding circles and heights give a lower bound
+            pairs = [(b, o) for b, o in pairs if lower_bound(bb[b], ob[o]) < cutoff]
         for b, o in pairs:
             sa, so = shapes[b], obs[o]
-            d, pa, pb, n = prism_distance(*sa, *so)
+            d, pa, pb, n = prism_distance(
+                *sa, *so, disjoint=cores_apart(bb[b], ob[o], sa[1], so[1])
+            )
             if cutoff is None or d < cutoff:
                 kind, i = self.bodies[b]
                 rows.append((d, kind, i, o, False, pa, pb, n, b, -1))
         if self.platform_pairs:
-            idx = [b for b, (kind, _) in enumerate(self.bodies) if kind == "platform"]
+            idx = self._platform_idx
             for u in range(len(idx)):
                 for v in range(u + 1, len(idx)):
                     d, pa, pb, n = prism_distance(*shapes[idx[u]], *shapes[idx[v]])
@@ -451,7 +314,28 @@ class World:
 
     def min_clearance(self, q: ArrayLike, t: float = 0.0) -> float:
         """Smallest signed distance over all pairs [m] (inf if there are none)."""
-        return self.clearances(q, t).min
+        qq = self._check_q(q)
+        t = float(t)
+        kin = self._kinematics(qq)
+        shapes = self._body_shapes(kin)
+        obs = self._obstacle_shapes(t)
+        best = math.inf
+        if self.platform_pairs:
+            idx = self._platform_idx
+            for u in range(len(idx)):
+                for v in range(u + 1, len(idx)):
+                    best = min(best, prism_distance(*shapes[idx[u]], *shapes[idx[v]])[0])
+        # branch and bound: exact distances in increasing order of their lower bounds
+        bb, ob = bounds(shapes), self._obstacle_bounds(t)
+        queue = sorted(
+            (lower_bound(bb[b], ob[o]), b, o) for b in range(len(bb)) for o in range(len(ob))
+        )
+        for lb, b, o in queue:
+            if lb >= best:
+                break
+            hint = cores_apart(bb[b], ob[o], shapes[b][1], obs[o][1])
+            best = min(best, prism_distance(*shapes[b], *obs[o], disjoint=hint)[0])
+        return best
 
     def in_collision(self, q: ArrayLike, t: float = 0.0) -> bool:
         """True if any pair penetrates (signed distance < 0); uses the broad phase."""
@@ -483,45 +367,29 @@ class World:
         kin = self._kinematics(qq)
         shapes = self._body_shapes(kin)
         obs = self._obstacle_shapes(float(t0))
-        best = math.inf
-        for core_a, ra, a0, a1, sa in shapes:
-            for k, (core_b, rb, b0, b1, sb) in enumerate(obs):
+        bb, ob = bounds(shapes), bounds(obs)
+        # Bounding circles give, per pair, the earliest time contact is possible at all; pairs are
+        # then refined in that order and the search stops as soon as no pair can beat the best.
+        queue = []
+        for b, (_, _, a0, a1, sa) in enumerate(shapes):
+            for k, (_, _, b0, b1, sb) in enumerate(obs):
                 delta = contact_slack(a0, a1, sa, b0, b1, sb)
                 if delta == -math.inf:
                     continue  # vertically clear: a horizontal motion can never make contact
                 wx = v[0] - self.obstacles[k].velocity[0]
                 wy = v[1] - self.obstacles[k].velocity[1]
-                s = _first_contact(core_a, ra, core_b, rb, delta, wx, wy, min(best, horizon), tol)
-                best = min(best, s)
-                if best == 0.0:
-                    return 0.0
+                s_in = circle_entry(bb[b], ob[k], delta, wx, wy)
+                if s_in <= horizon:
+                    queue.append((s_in, b, k, delta, wx, wy))
+        queue.sort()
+        best = math.inf
+        for s_in, b, k, delta, wx, wy in queue:
+            if s_in >= best:
+                break
+            core_a, ra = shapes[b][0], shapes[b][1]
+            core_b, rb = obs[k][0], obs[k][1]
+            s = first_contact(
+                core_a, ra, core_b, rb, delta, wx, wy, min(best, horizon), tol, s0=s_in
+            )
+            best = min(best, s)
         return best if best <= horizon else math.inf
-
-
-def _first_contact(
-    core_a: list,
-    ra: float,
-    core_b: list,
-    rb: float,
-    delta: float,
-    wx: float,
-    wy: float,
-    horizon: float,
-    tol: float,
-    max_iter: int = 200,
-) -> float:
-    """Smallest s >= 0 with footprint distance(a + w s, b) <= delta (+ tol), or inf beyond horizon."""
-    s = 0.0
-    for _ in range(max_iter):
-        moved = [(x + wx * s, y + wy * s) for x, y in core_a]
-        d, *_, nx, ny = footprint_distance(moved, ra, core_b, rb)
-        f = d - delta
-        if f <= tol:
-            return s
-        slope = nx * wx + ny * wy  # d/ds of the distance (a sub-gradient at kinks)
-        if slope >= 0.0:
-            return math.inf  # convex and not decreasing: never closer
-        s += f / -slope
-        if s > horizon:
-            return math.inf
-    return s  # still conservative (an iterate left of the root)

@@ -58,10 +58,16 @@ class MpcSettings(BaseModel):
         gt=0.0,
         description="Exact L1 penalty per metre of clearance slack (soft obstacle constraints).",
     )
+    w_prox: float = Field(
+        0.0,
+        ge=0.0,
+        description="Proximal weight on |w - w_bar|^2 in each SQP subproblem (QP backend only): "
+        "damps the step and conditions the QP for OSQP; it vanishes at convergence.",
+    )
 
     # --- limits ------------------------------------------------------------------------------
     margin: float = Field(
-        0.0, ge=-0.5, le=5.0, description="Required clearance of every body pair [m]."
+        0.02, ge=-0.5, le=5.0, description="Required clearance of every body pair [m]."
     )
     mu: float = Field(0.3, gt=0.0, description="Lower bound on every arm's body-frame X_i [m].")
     alpha_limits: tuple[float, float] = Field(
@@ -89,9 +95,14 @@ class MpcSettings(BaseModel):
         "rows are padded inactive so the QP sparsity never changes).",
     )
     cutoff: float = Field(
-        1.5, gt=0.0, description="Pairs farther than this (plus the margin) are ignored [m]."
+        0.75, gt=0.0, description="Pairs farther than this (plus the margin) are ignored [m]."
     )
     robot_pairs: bool = Field(True, description="Include platform-vs-platform pairs.")
+    midpoints: bool = Field(
+        True,
+        description="Also constrain the clearances half-way between prediction stages (K more "
+        "rows per stage): bounds the corner cutting between samples to a quarter.",
+    )
 
     # --- SQP / trust region ------------------------------------------------------------------
     trust_region: float = Field(
@@ -112,7 +123,8 @@ class MpcSettings(BaseModel):
 
     # --- OSQP --------------------------------------------------------------------------------
     osqp_max_iter: int = Field(4000, ge=10, description="OSQP iteration cap per QP.")
-    osqp_eps: float = Field(1e-5, gt=0.0, description="OSQP absolute and relative tolerance.")
+    osqp_eps: float = Field(1e-3, gt=0.0, description="OSQP absolute and relative tolerance.")
+    osqp_rho: float = Field(1.0, gt=0.0, description="OSQP initial ADMM step rho.")
     osqp_rho_interval: int = Field(
         25, ge=1, description="OSQP adaptive_rho_interval (fixed: deterministic runs)."
     )
@@ -139,6 +151,26 @@ class MpcSettings(BaseModel):
         gt=0.0,
         description="A solve whose predicted clearance slack or constraint violation exceeds this "
         "is treated as failed [m].",
+    )
+    stall_time: float = Field(
+        3.0,
+        gt=0.0,
+        description="If the plans make less than blocked_progress of the commanded progress (or "
+        "the applied object speed stays below stall_speed) this long while motion is commanded, "
+        "the path is blocked: the controller ends the run in a safe stop [s].",
+    )
+    blocked_progress: float = Field(
+        0.2,
+        ge=0.0,
+        le=1.0,
+        description="Fraction of the commanded travel over the horizon below which a plan counts "
+        "as blocked.",
+    )
+    stall_speed: float = Field(
+        0.02, ge=0.0, description="Object speed below which the team counts as stalled [m/s]."
+    )
+    goal_tolerance: float = Field(
+        0.05, gt=0.0, description="Distance at which a waypoint / the goal counts as reached [m]."
     )
     seed: int = Field(0, description="Seed of any randomised choice (kept for reproducibility).")
 

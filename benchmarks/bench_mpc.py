@@ -1,0 +1,239 @@
+"""Benchmark of the MPC backends against do-mpc on scenarios/bench-standard.toml.
+
+Usage (from the repository root; do-mpc is the optional ``bench`` extra)::
+
+    .venv/bin/pip install -e '.[bench]'
+    .venv/bin/python benchmarks/bench_mpc.py                  # osqp, ipopt, do-mpc, 60 steps
+    .venv/bin/python benchmarks/bench_mpc.py --scaling        # + step time vs N and horizon
+    .venv/bin/python benchmarks/bench_mpc.py --out results/bench_mpc.md
+
+Every backend runs the same closed loop: 60 control steps of 0.1 s, the full 5N model as the plant
+(RK4 at 0.01 s), the MPC predicting with the reduced model over 20 x 0.1 s. For do-mpc the
+problem is written the way its users would: the reduced model as a do-mpc ``Model``, the stage
+cost as ``lterm``, X_i >= mu and |platform_i(z) - c| - (r_o + r_p) >= 0 as nonlinear constraints
+(the clearance soft, with do-mpc's own slack penalty), IPOPT with do-mpc's default collocation.
+Printed: per-step solve time median / p95 / max [ms], closed-loop min clearance [m] and max grasp
+error [m], and each backend's median relative to do-mpc's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from npd_mpc.mpc import MpcSettings
+from npd_mpc.mpc.controller import MpcController
+from npd_mpc.reduced import ReducedModel
+from npd_mpc.scenario import Scenario, load_scenario, scenario_from_dict
+from npd_mpc.simulate import Controller, simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class DoMpcController(Controller):
+    """do-mpc's MPC on the reduced model (the baseline a user would otherwise write)."""
+
+    name = "do-mpc"
+
+    def __init__(self, scenario: Scenario) -> None:
+        import do_mpc
+
+        self.scenario = scenario
+        self.team = scenario.build_team()
+        s: MpcSettings = scenario.strategy  # type: ignore[assignment]
+        self.settings = s
+        model, z0 = ReducedModel.from_q(self.team, scenario.q0_array())
+        self.rmodel = model
+        n = self.team.n_robots
+        m = do_mpc.model.Model("continuous", "SX")
+        z = m.set_variable("_x", "z", shape=(model.n_z, 1))
+        u = m.set_variable("_u", "u", shape=(model.n_u, 1))
+        m.set_rhs("z", model.dynamics_expr(z, u))
+        v = scenario.command_velocity()
+        phi = ca.vertcat(*[z[2 + 3 * i] for i in range(n)])
+        heading = math.atan2(v[1], v[0])
+        internal = u[2:]
+        m.set_expression(
+            "lterm",
+            s.w_track * ((u[0] - v[0]) ** 2 + (u[1] - v[1]) ** 2)
+            + s.w_internal * ca.sumsqr(internal)
+            + s.w_heading * ca.sumsqr(phi - heading),
+        )
+        m.set_expression("mterm", s.w_heading * s.w_terminal * ca.sumsqr(phi - heading))
+        q = model.q_expr(z)
+        r_p = scenario.team.platform_radius
+        for k, o in enumerate(scenario.obstacles):
+            c = np.asarray(o.center, dtype=float)
+            r_o = float(getattr(o, "radius", 0.0))
+            for i in range(n):
+                d = ca.sqrt((q[5 * i] - c[0]) ** 2 + (q[5 * i + 1] - c[1]) ** 2)
+                m.set_expression(f"clear_{k}_{i}", -(d - (r_o + r_p)))
+        for i in range(n):
+            al, be = z[3 + 3 * i], z[4 + 3 * i]
+            xi = self.team.l1[i] * ca.cos(al) + self.team.l2[i] * ca.cos(al + be)
+            m.set_expression(f"armx_{i}", -xi)
+        m.setup()
+        mpc = do_mpc.controller.MPC(m)
+        mpc.settings.n_horizon = s.horizon
+        mpc.settings.t_step = s.step
+        mpc.settings.store_full_solution = False
+        mpc.settings.nlpsol_opts = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": 0}
+        mpc.set_objective(lterm=m.aux["lterm"], mterm=m.aux["mterm"])
+        mpc.set_rterm(u=0.0)
+        ulim = np.concatenate([[s.u_max, s.u_max], np.full(model.n_u - 2, s.u_internal_max)])
+        mpc.bounds["lower", "_u", "u"] = -ulim
+        mpc.bounds["upper", "_u", "u"] = ulim
+        for k in range(len(scenario.obstacles)):
+            for i in range(n):
+                mpc.set_nl_cons(f"clear_{k}_{i}", m.aux[f"clear_{k}_{i}"], ub=-s.margin,
+                                soft_constraint=True, penalty_term_cons=s.w_slack)
+        for i in range(n):
+            mpc.set_nl_cons(f"armx_{i}", m.aux[f"armx_{i}"], ub=-s.mu)
+        mpc.setup()
+        self.mpc = mpc
+        self.z0 = z0
+        self.times: list[float] = []
+
+    def reset(self, t0: float, q0: np.ndarray) -> None:
+        self.mpc.x0 = self.z0
+        self.mpc.set_initial_guess()
+        self.times = []
+
+    def __call__(self, t: float, q: np.ndarray) -> np.ndarray:
+        z = self.rmodel.z_from_q(q)
+        t1 = time.perf_counter()
+        u = self.mpc.make_step(z.reshape(-1, 1))
+        self.times.append(time.perf_counter() - t1)
+        return np.asarray(u, dtype=float).ravel()
+
+    def summary(self) -> dict[str, Any]:
+        return _stats(np.array(self.times) * 1e3)
+
+
+def _stats(ms: np.ndarray) -> dict[str, Any]:
+    return {
+        "solve_time_ms": {
+            "median": float(np.median(ms)),
+            "p95": float(np.percentile(ms, 95)),
+            "max": float(np.max(ms)),
+        }
+    }
+
+
+def run(scenario: Scenario, backend: str, steps: int) -> dict[str, Any]:
+    """Closed loop of ``steps`` control periods with ``backend``; returns the figures."""
+    team = scenario.build_team()
+    world = scenario.build_world(team)
+    if backend == "do-mpc":
+        ctrl: Any = DoMpcController(scenario)
+    else:
+        ctrl = MpcController(
+            team, scenario.strategy, world, scenario.command_velocity(), solver=backend  # type: ignore[arg-type]
+        )
+    res = simulate(team, scenario.q0_array(), ctrl, steps * scenario.control_period,
+                   dt=scenario.dt, control_period=scenario.control_period, world=world)
+    out = ctrl.summary()
+    return {
+        "backend": backend,
+        "status": res.status,
+        "steps": len(res.control_steps),
+        "median_ms": out["solve_time_ms"]["median"],
+        "p95_ms": out["solve_time_ms"]["p95"],
+        "max_ms": out["solve_time_ms"]["max"],
+        "min_clearance": float(np.min(res.clearance)),
+        "grasp_error": float(np.max(res.grasp_error)),
+        "failures": out.get("failure_count", 0),
+        "x_progress": float(res.object_path()[-1, 0] - res.object_path()[0, 0]),
+    }
+
+
+def ring_scenario(base: Scenario, n: int, horizon: int) -> Scenario:
+    """``base`` with N robots on a ring (end-effectors >= 0.8 m apart, same arm posture) and the
+    given horizon; the obstacle keeps its place in the path."""
+    alpha, beta = 0.6, -1.0
+    l1, l2 = 1.0, 0.8
+    bx = l1 * math.cos(alpha) + l2 * math.cos(alpha + beta)
+    by = l1 * math.sin(alpha) + l2 * math.sin(alpha + beta)
+    rad = max(0.45, 0.8 / (2 * math.sin(math.pi / n)))
+    q0 = []
+    for i in range(n):
+        th = 2 * math.pi * i / n
+        ex, ey = rad * math.cos(th) - 0.2, rad * math.sin(th) - 0.15
+        q0.append([ex - bx, ey - by, 0.0, alpha, beta])
+    data = base.model_dump(mode="json", exclude_none=True)
+    data["name"] = f"bench-ring-{n}-h{horizon}"
+    data["team"]["link_lengths"] = [[l1, l2]] * n
+    data["team"]["q0"] = q0
+    data["strategy"]["horizon"] = horizon
+    return scenario_from_dict(data)
+
+
+def table(rows: list[dict[str, Any]], ref: float | None) -> str:
+    head = ("| backend | steps | median [ms] | p95 [ms] | max [ms] | x median / do-mpc | "
+            "min clearance [m] | max grasp error [m] | failures | status |")
+    lines = [head, "|" + "---|" * 10]
+    for r in rows:
+        ratio = f"{r['median_ms'] / ref:.3f}" if ref else "-"
+        lines.append(
+            f"| {r['backend']} | {r['steps']} | {r['median_ms']:.2f} | {r['p95_ms']:.2f} | "
+            f"{r['max_ms']:.2f} | {ratio} | {r['min_clearance']:.5f} | {r['grasp_error']:.2e} | "
+            f"{r['failures']} | {r['status']} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "bench-standard.toml"))
+    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--backends", nargs="+", default=["osqp", "ipopt", "do-mpc"])
+    ap.add_argument("--scaling", action="store_true", help="also time N = 3, 6, 12 and H = 10, 20, 40")
+    ap.add_argument("--out", help="also write the tables as Markdown to this file")
+    args = ap.parse_args(argv)
+    sc = load_scenario(args.scenario)
+    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, " \
+              f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
+    print(f"machine: {machine}")
+    rows = []
+    for b in args.backends:
+        if b == "do-mpc":
+            try:
+                import do_mpc  # noqa: F401
+            except ImportError:
+                print("do-mpc is not installed: `.venv/bin/pip install -e '.[bench]'`", file=sys.stderr)
+                continue
+        rows.append(run(sc, b, args.steps))
+        print(f"  {b}: median {rows[-1]['median_ms']:.2f} ms", flush=True)
+    ref = next((r["median_ms"] for r in rows if r["backend"] == "do-mpc"), None)
+    text = [f"# MPC benchmark ({sc.name}, {args.steps} closed-loop steps)", "", f"Machine: {machine}",
+            "", table(rows, ref)]
+    if args.scaling:
+        srows = []
+        for n, h in [(3, 20), (6, 20), (12, 20), (3, 10), (3, 40)]:
+            s2 = ring_scenario(sc, n, h)
+            for b in [b for b in args.backends if b != "do-mpc"]:
+                r = run(s2, b, min(args.steps, 30))
+                r["backend"] = f"{b} N={n} H={h}"
+                srows.append(r)
+                print(f"  {r['backend']}: median {r['median_ms']:.2f} ms", flush=True)
+        text += ["", "## Step time against N and horizon (ring formations, 30 steps)", "",
+                 table(srows, None)]
+    out = "\n".join(text) + "\n"
+    print(out)
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""``npd-mpc plan SCENARIO [--solver osqp|ipopt] [--out DIR] [--iterations N]``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..scenario import load_scenario
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``plan``."""
+    p = subparsers.add_parser(
+        "plan", help="plan a whole manoeuvre offline with the MPC, replay and check it",
+        description="Solve one long-horizon MPC problem for SCENARIO's whole duration (iterated to "
+        "convergence), replay the planned inputs open loop in the full-model simulator and check "
+        "clearance and grasp error. Writes plan.csv (t, z, u per stage), trajectory.csv (the "
+        "replay) and plan.json to DIR. Exit 0 when the replay is collision-free (within 1 mm) "
+        "with the grasp kept (1e-6 m), else 1.",
+    )
+    p.add_argument("scenario", help="scenario file or built-in scenario name")
+    p.add_argument("--solver", choices=("osqp", "ipopt"),
+                   help="backend (default: the scenario's [strategy] solver, else osqp)")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="output directory (default: out/<scenario-name>-plan-<solver>/)")
+    p.add_argument("--iterations", type=int, metavar="N",
+                   help="SQP / outer iterations (default: [strategy] plan_iterations)")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Plan, write, print a 3-line summary."""
+    from ..errors import ConfigurationError
+    from ..mpc.plan import plan_scenario
+
+    if args.iterations is not None and args.iterations < 1:
+        raise ConfigurationError(f"--iterations must be >= 1, got {args.iterations}")
+    sc = load_scenario(args.scenario)
+    solver = args.solver
+    out = args.out or Path("out") / f"{sc.name}-plan-{solver or 'default'}"
+    outcome = plan_scenario(sc, solver, out, iterations=args.iterations)
+    print(f"wrote {', '.join(p.name for p in outcome.files.values())} to {out}/")
+    for line in outcome.summary_lines():
+        print(line)
+    return 0 if outcome.ok else 1

@@ -1,0 +1,45 @@
+"""``npd-mpc run SCENARIO [--strategy KIND] [--out DIR] [--animate]``."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..errors import ScenarioError
+from ..scenario import STRATEGY_KINDS, load_scenario
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Register ``run``."""
+    p = subparsers.add_parser(
+        "run", help="simulate a scenario and write metrics, trajectory and figures",
+        description="Simulate SCENARIO (a TOML file or a built-in name, see `npd-mpc scenarios`) "
+        "with the full-model plant and write metrics.json, trajectory.csv, snapshots.png and "
+        "timeseries.png to DIR.",
+    )
+    p.add_argument("scenario", help="scenario file or built-in scenario name")
+    p.add_argument("--strategy", metavar="KIND",
+                   help="override the file's strategy kind (" + ", ".join(STRATEGY_KINDS) + ")")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="output directory (default: out/<scenario-name>-<strategy>/)")
+    p.add_argument("--animate", action="store_true", help="also write animation.gif")
+    p.add_argument("--no-figures", action="store_true", help="write only metrics and trajectory")
+    p.set_defaults(func=main)
+
+
+def main(args: argparse.Namespace) -> int:
+    """Run and print where things went and a 3-line summary; exit 0 on success, 1 otherwise."""
+    from ..run import run_scenario
+
+    if args.strategy is not None and args.strategy not in STRATEGY_KINDS:
+        raise ScenarioError(f"--strategy {args.strategy}: unknown strategy kind; expected one of "
+                            + ", ".join(STRATEGY_KINDS))
+    sc = load_scenario(args.scenario)
+    kind = args.strategy or sc.strategy.kind
+    out = args.out or Path("out") / f"{sc.name}-{kind}"
+    outcome = run_scenario(sc, args.strategy, out_dir=out, animate=args.animate, progress=True,
+                           figures=not args.no_figures)
+    print(f"wrote {', '.join(p.name for p in outcome.files.values())} to {out}/")
+    for line in outcome.summary_lines():
+        print(line)
+    return 0 if outcome.metrics["success"] else 1

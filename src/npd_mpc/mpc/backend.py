@@ -1,0 +1,193 @@
+"""What both backends share: the per-solve result and the outer (re-linearisation) loop.
+
+A backend solves the MPC problem from a state z0 at time t0: it re-evaluates the linearised
+clearances at the current guess, solves one subproblem (a QP for OSQP, an NLP for IPOPT), takes
+its solution as the new guess, and repeats up to ``iterations`` times or until the step is below
+the tolerance. One iteration per control step is the real-time iteration.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..team import FloatArray
+from .clearance import ClearanceModel
+from .problem import ClearanceRows, MpcProblem, Reference
+
+__all__ = ["Backend", "SolveResult", "Subsolution"]
+
+#: Statuses a solve can end with. ``solved`` and ``inaccurate`` give a usable plan.
+OK_STATUSES = ("solved", "inaccurate")
+
+
+@dataclass
+class Subsolution:
+    """One subproblem's outcome (internal to the backends)."""
+
+    status: str
+    w: FloatArray | None
+    iterations: int
+    violation: float
+    detail: str = ""
+
+
+@dataclass
+class SolveResult:
+    """Outcome of one MPC solve.
+
+    ``status`` is ``solved``, ``inaccurate`` (usable, looser tolerance), ``failed`` or
+    ``infeasible``; ``z`` (H+1, n_z) and ``u`` (H, n_u) the plan (None if unusable); ``slack`` the
+    largest clearance slack [m]; ``violation`` the largest constraint violation the solver
+    reported; wall times [s] split into clearance evaluation, linearisation and solve.
+    """
+
+    status: str
+    z: FloatArray | None
+    u: FloatArray | None
+    iterations: int
+    sqp_iterations: int
+    cost: float
+    violation: float
+    slack: float
+    min_predicted_clearance: float
+    t_clearance: float
+    t_linearise: float
+    t_solve: float
+    detail: str = ""
+    active_pairs: list[str] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        """True when the plan is usable."""
+        return self.status in OK_STATUSES and self.u is not None
+
+    @property
+    def wall_time(self) -> float:
+        """Total wall time of the solve [s]."""
+        return self.t_clearance + self.t_linearise + self.t_solve
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-serialisable summary (no arrays)."""
+        return {
+            "status": self.status,
+            "iterations": self.iterations,
+            "sqp_iterations": self.sqp_iterations,
+            "cost": _finite(self.cost),
+            "violation": _finite(self.violation),
+            "slack": _finite(self.slack),
+            "min_predicted_clearance": _finite(self.min_predicted_clearance),
+            "t_clearance_ms": 1e3 * self.t_clearance,
+            "t_linearise_ms": 1e3 * self.t_linearise,
+            "t_solve_ms": 1e3 * self.t_solve,
+            "detail": self.detail,
+        }
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+class Backend(ABC):
+    """Outer loop shared by the OSQP (SQP) and IPOPT backends."""
+
+    name = "backend"
+
+    def __init__(self, problem: MpcProblem, clearance: ClearanceModel) -> None:
+        self.problem = problem
+        self.clearance = clearance
+
+    @abstractmethod
+    def _subproblem(
+        self,
+        z0: FloatArray,
+        zbar: FloatArray,
+        ubar: FloatArray,
+        ref: Reference,
+        rows: ClearanceRows,
+        timing: dict[str, float],
+    ) -> Subsolution:
+        """Solve one subproblem around (zbar, ubar); add 'linearise' / 'solve' times to timing."""
+
+    def reset(self) -> None:  # noqa: B027 - optional hook
+        """Forget warm-start data (a new run)."""
+
+    def solve(
+        self,
+        z0: FloatArray,
+        t0: float,
+        ref: Reference,
+        zbar: FloatArray,
+        ubar: FloatArray,
+        iterations: int = 1,
+        tolerance: float = 1e-4,
+    ) -> SolveResult:
+        """Solve from state ``z0`` at time ``t0`` [s], starting at the guess (zbar, ubar).
+
+        ``zbar`` (H+1, n_z) should start at z0 (a rollout of ``ubar`` is a good guess).
+        """
+        pr = self.problem
+        lay = pr.layout
+        timing = {"clearance": 0.0, "linearise": 0.0, "solve": 0.0}
+        total_iter = 0
+        status, detail, violation = "failed", "", math.inf
+        w_best: FloatArray | None = None
+        rows = None
+        sqp = 0
+        for sqp in range(1, iterations + 1):
+            t = time.perf_counter()
+            rows = self.clearance.rows(zbar, t0, pr.step)
+            timing["clearance"] += time.perf_counter() - t
+            sub = self._subproblem(z0, zbar, ubar, ref, rows, timing)
+            total_iter += sub.iterations
+            status, detail, violation = sub.status, sub.detail, sub.violation
+            if sub.status not in OK_STATUSES or sub.w is None:
+                break
+            w_best = sub.w
+            zz, uu, _ = lay.split(sub.w)
+            step = max(float(np.max(np.abs(zz - zbar))), float(np.max(np.abs(uu - ubar))))
+            zbar, ubar = zz.copy(), uu.copy()
+            if step < tolerance:
+                break
+        if w_best is None or rows is None:
+            return SolveResult(
+                status=status if status not in OK_STATUSES else "failed",
+                z=None,
+                u=None,
+                iterations=total_iter,
+                sqp_iterations=sqp,
+                cost=math.inf,
+                violation=violation,
+                slack=math.inf,
+                min_predicted_clearance=math.nan,
+                t_clearance=timing["clearance"],
+                t_linearise=timing["linearise"],
+                t_solve=timing["solve"],
+                detail=detail,
+            )
+        zz, uu, ss = lay.split(w_best)
+        pred = rows.predicted(zz)
+        min_pred = float(pred[rows.active].min()) if rows.active.any() else math.inf
+        labels = sorted({lab for stage in rows.labels for lab in stage})
+        return SolveResult(
+            status=status,
+            z=zz.copy(),
+            u=uu.copy(),
+            iterations=total_iter,
+            sqp_iterations=sqp,
+            cost=pr.cost(w_best, ref),
+            violation=violation,
+            slack=float(np.max(ss, initial=0.0)),
+            min_predicted_clearance=min_pred,
+            t_clearance=timing["clearance"],
+            t_linearise=timing["linearise"],
+            t_solve=timing["solve"],
+            detail=detail,
+            active_pairs=labels,
+        )
+

@@ -1,0 +1,206 @@
+"""Helpers shared by the analytic strategies: the travel frame, arm circles, swept clearances.
+
+The swept clearance of a body is its exact signed distance to an obstacle over a straight
+translation: the set a convex rounded prism sweeps along a segment is again a rounded prism whose
+core is the convex hull of the core and its translate, so one exact prism distance
+(:func:`npd_mpc.geometry.analytic.prism_distance`) gives the minimum over the whole motion.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ..errors import ConfigurationError
+from ..geometry import World
+from ..geometry.analytic import prism_distance
+from ..team import DOF_PER_ROBOT, FloatArray, Team
+
+
+@dataclass(frozen=True)
+class TravelFrame:
+    """The commanded direction d (unit), its left normal n, heading theta [rad], speed [m/s]."""
+
+    speed: float
+    d: FloatArray
+    n: FloatArray
+    theta: float
+
+    @classmethod
+    def of(cls, velocity: ArrayLike) -> TravelFrame:
+        """Frame of a commanded object velocity (u_x, u_y) [m/s] (non-zero)."""
+        v = np.asarray(velocity, dtype=float).reshape(-1)
+        speed = float(np.hypot(*v[:2])) if v.shape == (2,) else 0.0
+        if not speed > 1e-12:
+            raise ConfigurationError(
+                f"the commanded velocity must be a non-zero (u_x, u_y) pair [m/s], got {velocity!r}"
+            )
+        d = v / speed
+        return cls(speed, d, np.array([-d[1], d[0]]), math.atan2(d[1], d[0]))
+
+    def lateral(self, p: ArrayLike) -> FloatArray:
+        """Lateral coordinate(s) n . p [m] of point(s) p (..., 2)."""
+        return np.asarray(p, dtype=float) @ self.n
+
+    def along(self, p: ArrayLike) -> FloatArray:
+        """Along-track coordinate(s) d . p [m]."""
+        return np.asarray(p, dtype=float) @ self.d
+
+
+def ee_points(team: Team, q: FloatArray) -> FloatArray:
+    """End-effector positions (N, 2) [m] (fast path, q already validated)."""
+    return np.asarray(team.num.ee_positions(q)).T
+
+
+def arm_points(team: Team, q: FloatArray) -> FloatArray:
+    """Body-frame arm coordinates (X_i, Y_i), shape (N, 2) [m] (fast path)."""
+    return np.asarray(team.num.arm_body(q)).T
+
+
+def wrap(a: ArrayLike) -> FloatArray:
+    """Angle(s) wrapped to [-pi, pi)."""
+    return (np.asarray(a, dtype=float) + math.pi) % (2 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class ArmCircle:
+    """Robot i's end-effector circle at fixed beta (DESIGN.md §4.3, thesis Fig. 4.3).
+
+    X = R cos(alpha + delta), Y = R sin(alpha + delta),
+    R^2 = l1^2 + l2^2 + 2 l1 l2 cos(beta), delta = atan2(l2 sin beta, l1 + l2 cos beta).
+    """
+
+    l1: float
+    l2: float
+    beta: float
+
+    @property
+    def R(self) -> float:  # noqa: N802 - the thesis's symbol
+        """Radius [m]."""
+        return math.sqrt(max(self.l1**2 + self.l2**2 + 2 * self.l1 * self.l2 * math.cos(self.beta),
+                             0.0))
+
+    @property
+    def delta(self) -> float:
+        """Phase [rad]."""
+        return math.atan2(self.l2 * math.sin(self.beta), self.l1 + self.l2 * math.cos(self.beta))
+
+    def xy(self, alpha: float) -> tuple[float, float]:
+        """(X, Y) [m] at shoulder angle alpha."""
+        return self.R * math.cos(alpha + self.delta), self.R * math.sin(alpha + self.delta)
+
+    def alpha_of_y(self, y: float) -> float:
+        """The alpha with Y(alpha) = y on the X > 0 branch (|y| < R), unwrapped near 0."""
+        return math.asin(max(-1.0, min(1.0, y / self.R))) - self.delta
+
+
+def settled_configuration(team: Team, q: ArrayLike, theta: float) -> FloatArray:
+    """q with every platform turned to heading ``theta`` about its fixed end-effector."""
+    qq = np.array(team.check_q(q), dtype=float)
+    ee = ee_points(team, qq)
+    body = arm_points(team, qq)
+    c, s = math.cos(theta), math.sin(theta)
+    for i in range(team.n_robots):
+        j = DOF_PER_ROBOT * i
+        X, Y = body[i]
+        qq[j] = ee[i, 0] - (c * X - s * Y)
+        qq[j + 1] = ee[i, 1] - (s * X + c * Y)
+        qq[j + 2] = theta
+    return qq
+
+
+def set_arm(team: Team, q: FloatArray, i: int, alpha: float, theta: float) -> FloatArray:
+    """Copy of q with robot i's shoulder at ``alpha``, heading ``theta``, end-effector kept."""
+    qq = np.array(q, dtype=float)
+    j = DOF_PER_ROBOT * i
+    ee = ee_points(team, qq)[i]
+    circle = ArmCircle(float(team.l1[i]), float(team.l2[i]), float(qq[j + 4]))
+    X, Y = circle.xy(alpha)
+    c, s = math.cos(theta), math.sin(theta)
+    qq[j : j + 4] = [ee[0] - (c * X - s * Y), ee[1] - (s * X + c * Y), theta, alpha]
+    return qq
+
+
+def _hull(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
+    """Counter-clockwise convex hull (Andrew's monotone chain); collinear -> a segment."""
+    pts = sorted(set(points))
+    if len(pts) <= 2:
+        return pts
+
+    def cross(o: tuple, a: tuple, b: tuple) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list = []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 1e-15:
+            lower.pop()
+        lower.append(p)
+    upper: list = []
+    for p in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 1e-15:
+            upper.pop()
+        upper.append(p)
+    hull = lower[:-1] + upper[:-1]
+    return hull if len(hull) >= 2 else pts[:1]
+
+
+def swept_clearances(
+    world: World, q: ArrayLike, velocity: ArrayLike, duration: float, t0: float = 0.0,
+    bodies: ArrayLike | None = None,
+) -> FloatArray:
+    """Minimum signed distance [m] of every body (rows, ``world.bodies`` order) to every obstacle
+    (columns) while the formation at ``q`` translates rigidly with ``velocity`` [m/s] for
+    ``duration`` [s] from time ``t0`` (obstacles move with their own velocities). Shape (B, O);
+    with a boolean mask ``bodies`` (B,) only those rows are computed (the others are inf)."""
+    v = np.asarray(velocity, dtype=float)
+    return swept_path_clearances(world, q, np.array([[0.0, 0.0], v * duration]),
+                                 np.array([0.0, duration]), t0, bodies)
+
+
+def swept_path_clearances(
+    world: World, q: ArrayLike, displacements: ArrayLike, times: ArrayLike, t0: float = 0.0,
+    bodies: ArrayLike | None = None,
+) -> FloatArray:
+    """Like :func:`swept_clearances` for a polyline translation: the formation at ``q`` is at
+    ``q + displacements[k]`` (K, 2) [m] at time ``t0 + times[k]`` [s], moving straight between
+    samples. Exact for the polyline; (B, O), rows outside the mask ``bodies`` left inf."""
+    qq = np.asarray(q, dtype=float)
+    disp = np.asarray(displacements, dtype=float)
+    ts = np.asarray(times, dtype=float)
+    kin = world._kinematics(qq)  # noqa: SLF001 - same package, exact body cores
+    shapes = world._body_shapes(kin)  # noqa: SLF001
+    obstacles = world._obstacle_shapes(float(t0))  # noqa: SLF001
+    mask = np.ones(len(shapes), dtype=bool) if bodies is None else np.asarray(bodies, dtype=bool)
+    out = np.full((len(shapes), len(obstacles)), np.inf)
+    for k, (core_b, rb, b0, b1, sb) in enumerate(obstacles):
+        ov = np.asarray(world.obstacles[k].velocity, dtype=float)
+        rel = disp - np.outer(ts, ov)  # body displacement relative to the obstacle
+        for b, (core, ra, a0, a1, sa) in enumerate(shapes):
+            if not mask[b]:
+                continue
+            best = math.inf
+            for m in range(len(rel) - 1):
+                (x0, y0), (x1, y1) = rel[m], rel[m + 1]
+                pts = [(p[0] + x0, p[1] + y0) for p in core] + [(p[0] + x1, p[1] + y1)
+                                                                 for p in core]
+                d = prism_distance(_hull(pts), ra, a0, a1, sa, core_b, rb, b0, b1, sb)[0]
+                best = min(best, d)
+            out[b, k] = best
+    return out
+
+
+def body_robot(world: World) -> FloatArray:
+    """Robot index of every body of ``world`` (-1 for the object), shape (B,)."""
+    return np.array([i for _, i in world.bodies], dtype=int)
+
+
+def platform_pair_clearance(world: World, q: ArrayLike, robot: int | None = None) -> float:
+    """Smallest platform-platform distance [m] at q (only pairs involving ``robot`` if given)."""
+    c = world.clearances(q)
+    mask = c.is_robot_pair
+    if robot is not None:
+        mask = mask & ((c.robot == robot) | (c.other == robot))
+    return float(c.distance[mask].min()) if np.any(mask) else math.inf

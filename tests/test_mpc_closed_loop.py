@@ -1,0 +1,201 @@
+"""Closed-loop tests of the MPC (issue #5): full-model plant, both backends.
+
+Tolerances: the plant is the full 5N model, the MPC predicts with the reduced model, so the grasp
+error stays at integration round-off (bound 1e-9 m); clearances are sampled every plant step,
+and runs must stay collision-free with the required margin less 1 mm (the corner cutting between
+prediction stages and the RTI linearisation error, both well below 1 mm here).
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from npd_mpc.cli import main as cli_main
+from npd_mpc.mpc import MpcSettings
+from npd_mpc.mpc.backend import Subsolution
+from npd_mpc.mpc.controller import MpcController, build_mpc_controller, mode_shares
+from npd_mpc.run import run_scenario
+from npd_mpc.scenario import load_scenario
+from npd_mpc.simulate import simulate
+
+GRASP_TOL = 1e-9  # [m]
+CLEARANCE_TOL = 1e-3  # [m]
+
+
+@pytest.mark.parametrize("kind", ["mpc-osqp", "mpc-ipopt"])
+@pytest.mark.parametrize("name", ["thesis-reconfiguration", "thesis-offset", "four-robots-diagonal"])
+def test_thesis_scenarios_are_avoided(name: str, kind: str) -> None:
+    sc = load_scenario(name)
+    out = run_scenario(sc, kind, figures=False)
+    m = out.metrics
+    assert m["success"], m["reason"]
+    margin = sc.with_strategy(kind).strategy.margin
+    assert m["min_clearance"] >= margin - CLEARANCE_TOL
+    assert m["max_grasp_error"] <= GRASP_TOL
+    assert m["failure_count"] == 0 and not m["safe_stop"]
+    st = m["solve_time_ms"]
+    assert 0 < st["median"] <= st["p95"] <= st["max"]
+    share = m["avoidance_mode_share"]
+    assert sum(share.values()) == pytest.approx(1.0)
+    if name == "thesis-reconfiguration":
+        # a low obstacle under the arms: the platforms move aside with their internal modes
+        assert share["rotation"] + share["translation"] > share["lateral"]
+    # the object ends near its commanded path end (it was not stopped)
+    path = out.result.object_path()
+    v = sc.command_velocity()
+    assert float((path[-1] - path[0]) @ v / np.hypot(*v)) > 0.9 * sc.duration * np.hypot(*v)
+
+
+def test_bench_standard_within_targets() -> None:
+    sc = load_scenario("bench-standard")
+    for solver in ("osqp", "ipopt"):
+        ctrl = build_mpc_controller(sc, solver)
+        team = sc.build_team()
+        world = sc.build_world(team)
+        res = simulate(team, sc.q0_array(), ctrl, sc.duration, dt=sc.dt,
+                       control_period=sc.control_period, world=world)
+        assert res.status == "completed"
+        assert len(res.control_steps) == 60
+        assert res.clearance.min() >= -CLEARANCE_TOL
+        assert res.grasp_error.max() <= 1e-6
+        assert res.object_path()[-1, 0] - res.object_path()[0, 0] > 5.5  # kept moving
+
+
+def test_wall_ends_in_a_recorded_safe_stop() -> None:
+    sc = load_scenario("wall")
+    out = run_scenario(sc, figures=False)
+    m = out.metrics
+    assert m["status"] == "stopped" and not m["success"]
+    assert m["safe_stop"] and "blocked" in m["safe_stop_reason"]
+    assert m["min_clearance"] >= sc.strategy.margin - CLEARANCE_TOL  # stopped in front of it
+    assert not m["collided"]
+    u = out.result.u
+    assert np.all(u[-1] == 0.0)  # the last input is the safe stop
+
+
+@pytest.mark.parametrize("solver", ["osqp", "ipopt"])
+def test_same_scenario_gives_identical_inputs_twice(solver: str) -> None:
+    sc = load_scenario("bench-standard")
+    team = sc.build_team()
+    world = sc.build_world(team)
+    runs = []
+    for _ in range(2):
+        ctrl = build_mpc_controller(sc, solver)
+        res = simulate(team, sc.q0_array(), ctrl, 3.5, dt=sc.dt,
+                       control_period=sc.control_period, world=world)
+        runs.append(res.u)
+    assert np.array_equal(runs[0], runs[1])
+
+
+class _FailingBackend:
+    """Wraps a backend so that its subproblems fail on chosen solves (solver failure injection)."""
+
+    def __init__(self, backend, fail_calls: set[int]) -> None:
+        self.inner = backend
+        self.fail_calls = fail_calls
+        self.calls = 0
+        self._orig = backend._subproblem
+        backend._subproblem = self._sub
+
+    def _sub(self, *args, **kwargs):
+        self.calls += 1
+        if self.calls in self.fail_calls:
+            return Subsolution("failed", None, 0, float("inf"), "injected failure")
+        return self._orig(*args, **kwargs)
+
+
+def test_failed_solves_fall_back_then_stop_then_recover() -> None:
+    sc = load_scenario("bench-standard")
+    team = sc.build_team()
+    world = sc.build_world(team)
+    s = sc.strategy.model_copy(update={"max_fallback_steps": 3})
+    ctrl = MpcController(team, s, world, sc.command_velocity(), solver="osqp")
+    ctrl.reset(0.0, sc.q0_array())
+    _FailingBackend(ctrl.backend, set(range(5, 12)))
+    res = simulate(team, sc.q0_array(), ctrl, 2.0, dt=sc.dt, control_period=sc.control_period,
+                   world=world)
+    assert res.status == "completed"
+    modes = [r["mode"] for r in res.info]
+    assert modes[:4] == ["plan"] * 4
+    assert modes[4:7] == ["shifted_plan"] * 3
+    assert modes[7:11] == ["safe_stop"] * 4
+    assert modes[11] == "plan" and ctrl.recoveries == 1
+    stop_rows = res.control_steps[7:11]
+    assert np.all(res.u[stop_rows] == 0.0)
+    summ = ctrl.summary()
+    assert summ["failures"] == {"failed": 7}
+    assert summ["fallbacks"] == {"shifted_plan": 3, "safe_stop": 4}
+    assert res.grasp_error.max() <= GRASP_TOL
+
+
+def test_controller_info_and_summary_are_json() -> None:
+    sc = load_scenario("bench-standard")
+    ctrl = build_mpc_controller(sc, "ipopt")
+    assert ctrl.name == "mpc-ipopt"
+    team = sc.build_team()
+    res = simulate(team, sc.q0_array(), ctrl, 0.5, dt=sc.dt, control_period=sc.control_period)
+    json.dumps(res.info)
+    js = json.loads(json.dumps(ctrl.summary()))
+    for key in ("solve_time_ms", "failures", "fallbacks", "avoidance_mode_share"):
+        assert key in js
+    info = res.info[-1]
+    assert info["status"] in ("solved", "inaccurate")
+    assert info["solve_ms"] == pytest.approx(
+        info["t_clearance_ms"] + info["t_linearise_ms"] + info["t_solve_ms"])
+
+
+def test_goal_is_reached_and_run_ends() -> None:
+    sc = load_scenario("bench-standard")
+    data = sc.model_dump(mode="json", exclude_none=True)
+    data["obstacles"] = []
+    data["command"]["goal"] = [2.0, 1.0]
+    from npd_mpc.scenario import scenario_from_dict
+
+    sc2 = scenario_from_dict(data)
+    ctrl = build_mpc_controller(sc2, "osqp")
+    team = sc2.build_team()
+    res = simulate(team, sc2.q0_array(), ctrl, 6.0, dt=sc2.dt, control_period=sc2.control_period)
+    assert res.status == "stopped"  # the controller finished at the goal
+    assert np.hypot(*(res.object_path()[-1] - [2.0, 1.0])) < sc2.strategy.goal_tolerance
+
+
+def test_mode_shares() -> None:
+    u = np.zeros((2, 8))
+    u[0, 1] = 1.0  # lateral (command along x)
+    u[1, 2] = 1.0  # rotation of robot 0
+    u[1, 5] = 2.0  # translation of robot 0
+    assert mode_shares(u, np.array([1.0, 0.0]), 3) == pytest.approx(
+        {"rotation": 0.25, "translation": 0.5, "lateral": 0.25})
+
+
+def test_plan_cli_writes_and_checks(tmp_path) -> None:
+    out = tmp_path / "plan"
+    assert cli_main(["plan", "bench-standard", "--solver", "osqp", "--out", str(out),
+                     "--iterations", "15"]) == 0
+    summary = json.loads((out / "plan.json").read_text())
+    assert summary["ok"] and summary["stages"] == 60
+    assert summary["replay_min_clearance"] >= -CLEARANCE_TOL
+    assert summary["replay_max_grasp_error"] <= 1e-6
+    assert summary["max_path_gap"] < 1e-4  # the replay follows the plan
+    header = (out / "plan.csv").read_text().splitlines()[0].split(",")
+    assert header[:3] == ["t", "pc_x", "pc_y"] and header[-1] == "ut3"
+    assert (out / "trajectory.csv").exists()
+
+
+def test_plan_cli_bad_input_is_one_line(tmp_path, capsys) -> None:
+    assert cli_main(["plan", "bench-standard", "--iterations", "0"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--iterations" in err[0]
+    assert cli_main(["plan", str(tmp_path / "missing.toml")]) == 2
+
+
+def test_unknown_solver_is_a_clear_error() -> None:
+    from npd_mpc.errors import ConfigurationError
+
+    sc = load_scenario("bench-standard")
+    with pytest.raises(ConfigurationError, match="osqp, ipopt"):
+        build_mpc_controller(sc, "gurobi")
+    assert MpcSettings().backend == "osqp"
