@@ -441,6 +441,15 @@ def test_cutoff_is_subset_of_full(team3: Team) -> None:
             assert world.min_clearance(q) == pytest.approx(full.min)
 
 
+def test_infinite_cutoff_is_everything(team3: Team) -> None:
+    rng = np.random.default_rng(8)
+    world = World(team3, mixed_geometry(3), random_obstacles(rng, 5))
+    q = random_q(rng, 3)
+    np.testing.assert_array_equal(
+        world.clearances(q, cutoff=math.inf).distance, world.clearances(q).distance
+    )
+
+
 def test_cutoff_moving_obstacles_other_team_sizes() -> None:
     """Broad phase follows moving obstacles over time; works for N = 2 and N = 4 teams."""
     rng = np.random.default_rng(6)
@@ -596,6 +605,12 @@ def test_moving_obstacle_clearance(team3: Team) -> None:
         (lambda: PolygonObstacle([(0, 0), (1, 0), (1, 0), (0, 1)], 1.0), "repeated"),
         (lambda: PolygonObstacle([(0, 0), (1, 0), (2, 0), (0, 1)], 1.0), "collinear"),
         (lambda: PolygonObstacle([(0, 0), (1, 0)], 1.0), ">= 3"),
+        (
+            lambda: PolygonObstacle(
+                [(math.cos(a), math.sin(a)) for a in np.arange(5) * 4 * np.pi / 5], 1.0
+            ),
+            "self-intersecting",
+        ),
         (lambda: PolygonObstacle([(0, 0), (1, 0), (0, np.nan)], 1.0), "finite"),
         (lambda: RobotGeometry(platform_radius=0.0), "platform_radius"),
         (lambda: RobotGeometry(link_radius=-0.1), "link_radius"),

@@ -292,4 +292,7 @@ def test_swept_clearance_is_the_minimum_over_the_motion() -> None:
             b = world.bodies.index((str(kind), int(robot)))
             dense[b, other] = min(dense[b, other], d)
     assert np.all(sw <= dense + 1e-9)
-    np.testing.assert_allclose(sw, dense, atol=5e-3)
+    apart = dense > 0.0  # when some pose penetrates, the sweep reports a (deeper) penetration
+    np.testing.assert_allclose(sw[apart], dense[apart], atol=5e-3)
+    assert np.all(sw[~apart] < 0.0)
+    assert apart.any() and (~apart).any()

@@ -21,6 +21,7 @@ from .metrics import clearance_split
 from .run import run_scenario
 from .scenario import Scenario, load_scenario
 from .simulate import SimulationResult
+from .strategies.base import TravelFrame, wrap
 
 #: (scenario, what it shows)
 THESIS_RUNS = (
@@ -38,6 +39,27 @@ def _cell(v: object) -> str:
     if isinstance(v, float):
         return f"{v:.3g}"
     return str(v)
+
+
+def _measured_t1_t2(result: SimulationResult, metrics: dict, sc: Scenario) -> str:
+    """T1 (switch-off time of u^r) and T2 (then until |phi_i - theta| <= eps2) from the run,
+    next to their bounds."""
+    import numpy as np
+
+    eps2 = getattr(sc.strategy, "eps2", 1e-2)
+    parts = []
+    for r in metrics.get("feasibility", {}).get("robots", []):
+        i = r["index"]
+        t1 = metrics["switch_times"][i]
+        if t1 is None:
+            continue
+        theta = TravelFrame.of(sc.command_velocity()).theta
+        phi = np.abs(wrap(result.q[:, 5 * i + 2] - theta))
+        after = np.flatnonzero((result.t >= t1) & (phi <= eps2))
+        t2 = float(result.t[after[0]] - t1) if after.size else float("inf")
+        parts.append(f"robot {i}: T1 = {t1:.2f} s (bound {r['T1_bar']:.2f} s, switch checked "
+                     f"every control period), T2 = {t2:.2f} s (bound {r['T2_bar']:.2f} s)")
+    return "; ".join(parts) or "no robot moved"
 
 
 def reproduce(out_dir: str | Path = "results/thesis") -> Path:
@@ -63,7 +85,9 @@ def reproduce(out_dir: str | Path = "results/thesis") -> Path:
         [(f"({tag}) {name}", *panels[name]) for tag, name in
          (("a", "thesis-potential"), ("b", "thesis-offset"), ("c", "thesis-reconfiguration"))],
         out / "fig4_1.png")
-    feas = feasibility_test(load_scenario("thesis-reconfiguration"))
+    rec = load_scenario("thesis-reconfiguration")
+    feas = feasibility_test(rec)
+    measured = _measured_t1_t2(panels["thesis-reconfiguration"][0], rows[-1][2], rec)
     (out / "feasibility-thesis-reconfiguration.json").write_text(
         json.dumps(feas.to_dict(), indent=2) + "\n")
     lines = [
@@ -90,7 +114,7 @@ def reproduce(out_dir: str | Path = "results/thesis") -> Path:
         "the commanded straight line (the whole-formation strategies leave it on purpose).",
         "",
         f"Feasibility test of thesis-reconfiguration: {feas.reason}"
-        f" (`feasibility-thesis-reconfiguration.json`).",
+        f" (`feasibility-thesis-reconfiguration.json`). Simulated: {measured}.",
         "",
         f"Wall times measured on {platform.processor() or platform.machine()} "
         f"({os.cpu_count()} CPUs), Python {sys.version.split()[0]}.",

@@ -330,3 +330,34 @@ def contact_slack(a0: float, a1: float, sa: float, b0: float, b1: float, sb: flo
     if g < s:
         return math.sqrt(s * s - g * g)
     return -math.inf
+
+
+def convex_hull(points: Sequence[Point2]) -> list[Point2]:
+    """Counter-clockwise convex hull of 2-D points (Andrew's monotone chain), as a core: collinear
+    input gives a segment (its two end points), coincident input a single point."""
+    pts = sorted(set(points))
+    if len(pts) <= 2:
+        return pts
+
+    def cross(o: Point2, a: Point2, b: Point2) -> float:
+        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
+
+    lower: list[Point2] = []
+    for p in pts:
+        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 1e-15:
+            lower.pop()
+        lower.append(p)
+    upper: list[Point2] = []
+    for p in reversed(pts):
+        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 1e-15:
+            upper.pop()
+        upper.append(p)
+    hull = lower[:-1] + upper[:-1]
+    return hull if len(hull) >= 2 else pts[:1]
+
+
+def swept_core(core: Core, x0: float, y0: float, x1: float, y1: float) -> list[Point2]:
+    """Core of the set a rounded prism sweeps while translating straight from offset (x0, y0) to
+    (x1, y1) [m]: the convex hull of the two translates (the disc, height interval and ball are
+    unchanged, so the swept set is again a rounded prism)."""
+    return convex_hull([(p[0] + x0, p[1] + y0) for p in core] + [(p[0] + x1, p[1] + y1) for p in core])

@@ -1,12 +1,14 @@
-"""Cheap bounds for the mid phase and the time-to-contact search (rounded prisms, see
-:mod:`.analytic`): bounding circles, distance lower bounds, circle entry times, and the exact
-first-contact time of a translating footprint by Newton steps from the left. Lengths in metres,
-times in seconds, velocities in m/s.
+"""Cheap bounds for the broad phase and the time-to-contact search (rounded prisms, see
+:mod:`.analytic`): bounding circles, distance lower bounds (per pair, and for all pairs at once in
+numpy: :class:`PairBounds`), circle entry times, and the exact first-contact time of a translating
+footprint by Newton steps from the left. Lengths in metres, times in seconds, velocities in m/s.
 """
 
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 from .analytic import footprint_distance
 
@@ -99,3 +101,105 @@ def first_contact(
         if s > horizon:
             return math.inf
     return s  # still conservative (an iterate left of the root)
+
+
+class PairBounds:
+    """Vectorised lower bounds of every (body, obstacle) distance: the package's broad phase.
+
+    A broad phase only has to report a superset of the close pairs cheaply; this one does it with
+    bounding volumes evaluated for all pairs at once in numpy: the distance of the bounding-circle
+    centres (one complex subtraction and ``abs`` per pair) against precomputed thresholds that
+    fold in the circles' radii, the exact vertical gap of the height intervals and the balls'
+    radii. Everything that does not depend on the pose is computed once. For the teams and fields
+    here (10 bodies, up to a few hundred obstacles) that is several times cheaper than moving FCL
+    objects and colliding AABB trees. The few pairs that pass are then refined one by one
+    (:meth:`refine`: the exact lower bound of :func:`lower_bound`). Lengths in metres, times in
+    seconds.
+
+    Parameters
+    ----------
+    bodies, obstacles:
+        Rounded prisms ``(core, r2, z0, z1, s3)`` (see :mod:`.analytic`) of the bodies in any pose
+        and of the obstacles at t = 0; only their radii and heights are kept.
+    velocities:
+        (O, 2) obstacle velocities [m/s] (bounding circles move with them).
+    """
+
+    #: [m] slack added to every comparison of a bound, so rounding never drops a pair
+    SLACK = 1e-9
+
+    def __init__(self, bodies: list[tuple], obstacles: list[tuple], velocities: np.ndarray) -> None:
+        bb = bounds(bodies)
+        ob = bounds(obstacles)
+        n_b, n_o = len(bb), len(ob)
+        rad_b = np.array([b[2] for b in bb], dtype=float).reshape(n_b, 1)
+        rad_o = np.array([o[2] for o in ob], dtype=float).reshape(1, n_o)
+        #: (B,) bounding-circle radii of the bodies' footprints [m]
+        self.radius_body = rad_b.ravel()
+        c0 = np.array([o[:2] for o in ob], dtype=float).reshape(n_o, 2)
+        vel = np.asarray(velocities, dtype=float).reshape(n_o, 2)
+        self._c0 = c0[:, 0] + 1j * c0[:, 1]
+        self._vel = vel[:, 0] + 1j * vel[:, 1]
+        self.moving = bool(np.any(vel != 0.0))
+        z0b = np.array([b[3] for b in bb]).reshape(n_b, 1)
+        z1b = np.array([b[4] for b in bb]).reshape(n_b, 1)
+        z0o = np.array([o[3] for o in ob]).reshape(1, n_o)
+        z1o = np.array([o[4] for o in ob]).reshape(1, n_o)
+        gap = np.maximum(z0o - z1b, z0b - z1o)  # signed vertical gap of every pair
+        balls = np.array([b[5] for b in bb]).reshape(n_b, 1) + np.array(
+            [o[5] for o in ob]
+        ).reshape(1, n_o)
+        rsum = rad_b + rad_o
+        discs = np.array([s[1] for s in bodies], dtype=float).reshape(n_b, 1) + np.array(
+            [s[1] for s in obstacles], dtype=float
+        ).reshape(1, n_o)
+        # coarse bound max(|c_b - c_o| - rsum, gap) - balls: folded into two (B, O) arrays
+        self._rsum_balls = rsum + balls
+        self._gap_balls = gap - balls
+        self._apart_at = rsum - discs + 1e-9  # centre distance above which the cores are apart
+        self._limit: float | None = None
+        self._threshold = self._rsum_balls
+        # flat Python lists for the per-pair refinement
+        self._rsum = rsum.ravel().tolist()
+        self._gap = gap.ravel().tolist()
+        self._balls = balls.ravel().tolist()
+        self._discs = discs.ravel().tolist()
+
+    def centres(self, t: float) -> np.ndarray:
+        """(O,) obstacle bounding-circle centres at time ``t`` [s], as complex x + iy."""
+        return self._c0 + t * self._vel if self.moving else self._c0
+
+    def distances(self, centres: np.ndarray, t: float) -> np.ndarray:
+        """(B, O) distances of the body bounding-circle ``centres`` ((B,) complex) to the
+        obstacles' at time ``t``."""
+        return np.abs(np.subtract.outer(centres, self.centres(t)))
+
+    def coarse(self, dist: np.ndarray) -> np.ndarray:
+        """(B, O) lower bounds [m] from :meth:`distances` (circle gap or vertical gap, the larger;
+        :meth:`refine` adds the diagonal case)."""
+        return np.maximum(dist - self._rsum_balls, self._gap_balls)
+
+    def below(self, dist: np.ndarray, limit: float) -> np.ndarray:
+        """Ascending flat indices ``body * O + obstacle`` of the pairs whose coarse bound is below
+        ``limit`` [m] (one comparison per pair; the thresholds are kept for the last limit)."""
+        if limit != self._limit:
+            lim = limit + self.SLACK
+            self._threshold = np.where(self._gap_balls < lim, self._rsum_balls + lim, -np.inf)
+            self._limit = limit
+        return (dist < self._threshold).ravel().nonzero()[0]
+
+    def apart(self, dist: np.ndarray) -> np.ndarray:
+        """(B, O) True where the two cores are certainly disjoint (bounding circles apart)."""
+        return dist > self._apart_at
+
+    def refine(self, k: int, dist: float) -> tuple[float, bool]:
+        """For flat pair index ``k`` at centre distance ``dist`` [m]: the lower bound of
+        :func:`lower_bound` [m] and whether the cores are certainly disjoint (the ``disjoint``
+        promise of :func:`~.analytic.prism_distance`)."""
+        dxy = dist - self._rsum[k]
+        g = self._gap[k]
+        if g > 0.0:
+            lb = math.hypot(dxy, g) if dxy > 0.0 else g
+        else:
+            lb = dxy if dxy > g else g
+        return lb - self._balls[k], dxy + self._discs[k] > 1e-9

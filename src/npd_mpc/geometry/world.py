@@ -1,11 +1,14 @@
 """The world: the team's bodies and the obstacles, clearances, gradients and time to contact.
 
-Broad phase: python-fcl's ``DynamicAABBTreeCollisionManager``, manager against manager. Every robot
-body is an FCL object with its real shape (cylinder / box platform, capsule / box links, cylinder /
-box object) moved to the current pose, and every obstacle is registered as its AABB inflated by the
-requested cut-off, so the AABB trees report a superset of the pairs closer than the cut-off and far
-pairs cost nothing. A mid phase (bounding circle + height interval lower bound per pair) then drops
-most remaining candidates before the exact narrow phase.
+Broad phase: :class:`~.bounds.PairBounds`, a vectorised bounding-volume test of all (body,
+obstacle) pairs at once in numpy (bounding circle of each footprint, exact vertical gap of the
+height intervals, ball radii) giving a lower bound of every pair's distance; only pairs whose bound
+is below the cut-off (or, for :meth:`World.min_clearance`, below the best distance found so far,
+branch and bound) reach the narrow phase. For the sizes here it is several times cheaper than
+python-fcl's ``DynamicAABBTreeCollisionManager`` (moving 10 FCL objects alone costs more than the
+whole numpy test); the FCL manager (:mod:`.broadphase`) is still available with
+``World(..., broadphase="fcl")`` and is used automatically above :attr:`World.FCL_MIN_OBSTACLES`
+obstacles, where its AABB tree wins (measured with benchmarks/bench_geometry.py).
 
 Narrow phase: the exact 2-D-plus-height computation of :mod:`.analytic`, NOT FCL's distance.
 Why (measured with python-fcl 0.7.0.11 on thousands of random poses; see tests/test_geometry.py):
@@ -30,15 +33,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import GeometryError
 from ..team import DOF_PER_ROBOT, Team
-from .analytic import contact_slack, prism_distance
-from .bounds import bounds, circle_entry, cores_apart, first_contact, lower_bound
+from .analytic import contact_slack, prism_distance, swept_core
+from .bounds import PairBounds, bounds, circle_entry, first_contact
 from .broadphase import FclBroadPhase
 from .clearances import Clearances
 from .shapes import (
@@ -53,6 +56,9 @@ from .shapes import (
 FloatArray = NDArray[np.float64]
 #: A rounded prism (see :mod:`.analytic`): (core vertices, disc radius, z0, z1, ball radius).
 Prism = tuple[list, float, float, float, float]
+
+_SLACK = PairBounds.SLACK
+_INF = math.inf
 
 
 class World:
@@ -69,7 +75,16 @@ class World:
         constant velocity).
     platform_pairs:
         Also report platform-platform pairs (robots must not hit each other).
+    broadphase:
+        How :meth:`clearances` with a cut-off finds the candidate pairs: ``"bounds"`` (vectorised
+        bounding volumes, :class:`~.bounds.PairBounds`), ``"fcl"`` (python-fcl AABB trees, then the
+        same bounds on the pairs it reports) or ``"auto"`` (FCL from :attr:`FCL_MIN_OBSTACLES`
+        obstacles on). The results are identical; only the time differs.
     """
+
+    #: With ``broadphase="auto"``, use FCL's AABB trees from this many obstacles on (below it the
+    #: numpy bounds are faster; crossover measured with benchmarks/bench_geometry.py --scaling).
+    FCL_MIN_OBSTACLES = 400
 
     def __init__(
         self,
@@ -77,6 +92,7 @@ class World:
         geometry: TeamGeometry,
         obstacles: Sequence[Obstacle] = (),
         platform_pairs: bool = True,
+        broadphase: Literal["auto", "bounds", "fcl"] = "auto",
     ) -> None:
         if len(geometry.robots) != team.n_robots:
             raise GeometryError(
@@ -86,6 +102,10 @@ class World:
         for k, o in enumerate(obs):
             if not isinstance(o, (CylinderObstacle, BoxObstacle, PolygonObstacle)):
                 raise GeometryError(f"obstacle {k} is not an obstacle shape: {o!r}")
+        if broadphase not in ("auto", "bounds", "fcl"):
+            raise GeometryError(
+                f"broadphase must be 'auto', 'bounds' or 'fcl', got {broadphase!r}"
+            )
         self.team = team
         self.geometry = geometry
         self.obstacles = obs
@@ -100,24 +120,52 @@ class World:
             self.bodies += [("platform", i), ("link1", i), ("link2", i)]
         if geometry.object is not None:
             self.bodies.append(("object", -1))
+        self._platform_idx = [b for b, (kind, _) in enumerate(self.bodies) if kind == "platform"]
+        self._platform_pairs = [
+            (u, v, self._platform_idx[u], self._platform_idx[v])
+            for u in range(self._n)
+            for v in range(u + 1, self._n)
+        ]
+        # cylinder-cylinder platform pairs in closed form (min_clearance): (r_u, r_v, -min(h))
+        robots = geometry.robots
+        self._platform_cyl = [
+            (robots[u].platform_radius, robots[v].platform_radius,
+             -min(robots[u].platform_height, robots[v].platform_height))
+            if robots[u].platform_shape == robots[v].platform_shape == "cylinder" else None
+            for u, v, _, _ in self._platform_pairs
+        ]
+        # obstacles: static prisms once; moving ones per query time (see _obstacle_prism)
+        self._obs_static: list[Prism] = []
+        for o in obs:
+            core, r2 = o.footprint(0.0)
+            self._obs_static.append((core, r2, o.bottom, o.top, 0.0))
+        self._obs_is_moving = [o.velocity != (0.0, 0.0) for o in obs]
+        self._obs_t: float | None = None
+        self._obs_at_t: dict[int, Prism] = {}
+        #: Vectorised bounding-volume broad phase (always used by min_clearance / in_collision).
+        self.bounds = PairBounds(
+            self._body_shapes(self._kinematics(np.zeros(DOF_PER_ROBOT * self._n))),
+            self._obs_static,
+            np.array([o.velocity for o in obs], dtype=float).reshape(len(obs), 2),
+        )
+        self._radius = self.bounds.radius_body.tolist()
         #: The FCL broad phase (body objects and inflated obstacle proxies).
         self.broadphase = FclBroadPhase(geometry, list(zip(self._l1, self._l2)))
-        self._platform_idx = [b for b, (kind, _) in enumerate(self.bodies) if kind == "platform"]
-        self._obs_cache_t: float | None = None
-        self._obs_cache: list[Prism] = []
-        self._obs_bounds: list[tuple] | None = None
-        self._obs_bounds_t: float | None = None
+        self._use_fcl = broadphase == "fcl" or (
+            broadphase == "auto" and len(obs) >= self.FCL_MIN_OBSTACLES
+        )
 
     # ------------------------------------------------------------------ validation & kinematics
     def _check_q(self, q: ArrayLike) -> FloatArray:
         arr = np.asarray(q, dtype=float)
-        if arr.shape == (self._n, DOF_PER_ROBOT):
-            arr = arr.reshape(-1)
         if arr.shape != (DOF_PER_ROBOT * self._n,):
-            raise GeometryError(
-                f"q must have 5N = {DOF_PER_ROBOT * self._n} entries, got shape {arr.shape}"
-            )
-        if not np.all(np.isfinite(arr)):
+            if arr.shape == (self._n, DOF_PER_ROBOT):
+                arr = arr.reshape(-1)
+            else:
+                raise GeometryError(
+                    f"q must have 5N = {DOF_PER_ROBOT * self._n} entries, got shape {arr.shape}"
+                )
+        if not math.isfinite(arr.sum()) and not np.all(np.isfinite(arr)):
             k = int(np.argwhere(~np.isfinite(arr))[0, 0])
             raise GeometryError(
                 f"q has a non-finite entry {arr[k]} at index {k} (robot {k // DOF_PER_ROBOT}); "
@@ -125,64 +173,101 @@ class World:
             )
         return arr
 
+    @staticmethod
+    def _check_t(t: float, name: str = "time t") -> float:
+        t = float(t)
+        if not math.isfinite(t):
+            raise GeometryError(f"{name} must be finite, got {t}")
+        return t
+
     def _kinematics(self, q: FloatArray) -> list[tuple]:
         """Per robot: (c, e, ee, phi, alpha+phi, alpha+beta+phi) with 2-D points as tuples."""
-        out = []
+        return self._pose(q)[0]
+
+    def _pose(self, q: FloatArray) -> tuple[list[tuple], NDArray[np.complex128]]:
+        """:meth:`_kinematics` and the (B,) bounding-circle centres x + iy of the bodies (platform
+        centre, link midpoints, object centre), in ``bodies`` order, in one pass."""
+        kin = []
+        pts: list[float] = []
         ql = q.tolist()
+        cos, sin = math.cos, math.sin
+        sx = sy = 0.0
         for i in range(self._n):
             x, y, phi, al, be = ql[5 * i : 5 * i + 5]
-            a1, a2 = phi + al, phi + al + be
-            ex, ey = x + self._l1[i] * math.cos(a1), y + self._l1[i] * math.sin(a1)
-            px, py = ex + self._l2[i] * math.cos(a2), ey + self._l2[i] * math.sin(a2)
-            out.append(((x, y), (ex, ey), (px, py), phi, a1, a2))
-        return out
+            a1 = phi + al
+            a2 = a1 + be
+            l1, l2 = self._l1[i], self._l2[i]
+            ex, ey = x + l1 * cos(a1), y + l1 * sin(a1)
+            px, py = ex + l2 * cos(a2), ey + l2 * sin(a2)
+            kin.append(((x, y), (ex, ey), (px, py), phi, a1, a2))
+            pts += (x, y, 0.5 * (x + ex), 0.5 * (y + ey), 0.5 * (ex + px), 0.5 * (ey + py))
+            sx += px
+            sy += py
+        if self.geometry.object is not None:
+            pts += (sx / self._n, sy / self._n)
+        return kin, np.array(pts).view(np.complex128)
 
-    def _body_shapes(self, kin: list[tuple]) -> list[Prism]:
-        """Rounded-prism description (core, r2, z0, z1, s3) of every body, in ``bodies`` order."""
-        shapes: list[Prism] = []
-        for i, rg in enumerate(self.geometry.robots):
-            c, e, ee, phi, a1, a2 = kin[i]
-            if rg.platform_shape == "cylinder":
-                shapes.append(([c], rg.platform_radius, 0.0, rg.platform_height, 0.0))
-            else:
-                core = rectangle(c, rg.platform_size[0], rg.platform_size[1], phi)
-                shapes.append((core, 0.0, 0.0, rg.platform_height, 0.0))
-            r, h = rg.link_radius, rg.arm_height
-            for p0, p1, ang, ll in ((c, e, a1, self._l1[i]), (e, ee, a2, self._l2[i])):
-                if rg.link_shape == "capsule":
-                    shapes.append(([p0, p1], 0.0, h, h, r))
-                else:
-                    mid = (0.5 * (p0[0] + p1[0]), 0.5 * (p0[1] + p1[1]))
-                    shapes.append((rectangle(mid, ll, 2 * r, ang), 0.0, h - r, h + r, 0.0))
-        og = self.geometry.object
-        if og is not None:
+    def _body_prism(self, b: int, kin: list[tuple]) -> Prism:
+        """Rounded-prism description (core, r2, z0, z1, s3) of body ``b`` at kinematics ``kin``."""
+        kind, i = self.bodies[b]
+        if kind == "object":
+            og = self.geometry.object
+            assert og is not None
             pc = self._centroid(kin)
             if og.shape == "cylinder":
-                shapes.append(([pc], og.radius, og.bottom, og.top, 0.0))
-            else:
-                shapes.append(
-                    (rectangle(pc, og.size[0], og.size[1], og.yaw), 0.0, og.bottom, og.top, 0.0)
-                )
-        return shapes
+                return ([pc], og.radius, og.bottom, og.top, 0.0)
+            return (rectangle(pc, og.size[0], og.size[1], og.yaw), 0.0, og.bottom, og.top, 0.0)
+        rg = self.geometry.robots[i]
+        c, e, ee, phi, a1, a2 = kin[i]
+        if kind == "platform":
+            if rg.platform_shape == "cylinder":
+                return ([c], rg.platform_radius, 0.0, rg.platform_height, 0.0)
+            core = rectangle(c, rg.platform_size[0], rg.platform_size[1], phi)
+            return (core, 0.0, 0.0, rg.platform_height, 0.0)
+        if kind == "link1":
+            p0, p1, ang, ll = c, e, a1, self._l1[i]
+        else:
+            p0, p1, ang, ll = e, ee, a2, self._l2[i]
+        r, h = rg.link_radius, rg.arm_height
+        if rg.link_shape == "capsule":
+            return ([p0, p1], 0.0, h, h, r)
+        mid = (0.5 * (p0[0] + p1[0]), 0.5 * (p0[1] + p1[1]))
+        return (rectangle(mid, ll, 2 * r, ang), 0.0, h - r, h + r, 0.0)
+
+    def _body_shapes(self, kin: list[tuple]) -> list[Prism]:
+        """Rounded prisms of every body, in ``bodies`` order."""
+        return [self._body_prism(b, kin) for b in range(len(self.bodies))]
 
     def _centroid(self, kin: list[tuple]) -> tuple[float, float]:
         return (sum(k[2][0] for k in kin) / self._n, sum(k[2][1] for k in kin) / self._n)
 
-    def _obstacle_shapes(self, t: float) -> list[Prism]:
-        """(core, r2, z0, z1, 0.0) of every obstacle at time ``t`` (cached per t)."""
-        if self._obs_cache_t is None or (self._moving and t != self._obs_cache_t):
-            self._obs_cache = []
-            for o in self.obstacles:
-                core, r2 = o.footprint(t)
-                self._obs_cache.append((core, r2, o.bottom, o.top, 0.0))
-            self._obs_cache_t = t
-        return self._obs_cache
+    def _obstacle_prism(self, o: int, t: float) -> Prism:
+        """Rounded prism of obstacle ``o`` at time ``t`` (static ones built once, moving ones
+        built on demand and kept for the latest ``t``)."""
+        if not self._obs_is_moving[o]:
+            return self._obs_static[o]
+        if t != self._obs_t:
+            self._obs_t, self._obs_at_t = t, {}
+        prism = self._obs_at_t.get(o)
+        if prism is None:
+            ob = self.obstacles[o]
+            core, r2 = ob.footprint(t)
+            prism = self._obs_at_t[o] = (core, r2, ob.bottom, ob.top, 0.0)
+        return prism
 
-    def _obstacle_bounds(self, t: float) -> list[tuple]:
-        if self._obs_bounds_t != t or self._obs_bounds is None:
-            self._obs_bounds = bounds(self._obstacle_shapes(t))
-            self._obs_bounds_t = t
-        return self._obs_bounds
+    def _obstacle_shapes(self, t: float) -> list[Prism]:
+        if not self._moving:
+            return self._obs_static
+        return [self._obstacle_prism(o, t) for o in range(len(self.obstacles))]
+
+    def body_prisms(self, q: ArrayLike) -> list[Prism]:
+        """The bodies at ``q`` as rounded prisms ``(core, r2, z0, z1, s3)`` (see
+        :mod:`.analytic`), in :attr:`bodies` order: the exact sets every query measures."""
+        return self._body_shapes(self._kinematics(self._check_q(q)))
+
+    def obstacle_prisms(self, t: float = 0.0) -> list[Prism]:
+        """The obstacles at time ``t`` [s] as rounded prisms (see :meth:`body_prisms`)."""
+        return list(self._obstacle_shapes(self._check_t(t)))
 
     # ------------------------------------------------------------------ gradients
     def _grad_row(
@@ -213,6 +298,41 @@ class World:
             g[5 * i + 4] += sign * (-nx * (p[1] - e[1]) + ny * (p[0] - e[0]))
 
     # ------------------------------------------------------------------ queries
+    def _candidates(
+        self, kin: list[tuple], cen: NDArray[np.complex128], t: float, limit: float
+    ) -> tuple[list, list]:
+        """Flat pair indices ``b * O + o`` (ascending) whose lower bound is below ``limit`` [m]
+        (all pairs for ``limit = inf``), and per pair whether the cores are certainly apart."""
+        pb = self.bounds
+        if limit == _INF:
+            dist = pb.distances(cen, t)
+            return list(range(dist.size)), pb.apart(dist).ravel().tolist()
+        if self._use_fcl:
+            bp = self.broadphase
+            bp.update_bodies(kin, self._centroid(kin))
+            bp.update_obstacles(self._obstacle_shapes(t), max(limit, 0.0) + 1e-6, t, self._moving)
+            n_o = len(self.obstacles)
+            cb, co = cen.tolist(), pb.centres(t).tolist()
+            flat = [b * n_o + o for b, o in bp.candidates()]
+            dists = [abs(cb[b] - co[o]) for b, o in bp.candidates()]
+        else:
+            dist = pb.distances(cen, t)
+            keep = pb.below(dist, limit)
+            flat, dists = keep.tolist(), dist.ravel()[keep].tolist()
+        out, apart = [], []
+        lim = limit + _SLACK
+        for k, dk in zip(flat, dists):
+            lb, hint = pb.refine(k, dk)
+            if lb < lim:
+                out.append(k)
+                apart.append(hint)
+        return out, apart
+
+    def _platform_bound(self, kin: list[tuple], u: int, v: int, bu: int, bv: int) -> float:
+        """Lower bound of a platform pair's distance (both on the floor: footprints only)."""
+        (xu, yu), (xv, yv) = kin[u][0], kin[v][0]
+        return math.hypot(xu - xv, yu - yv) - self._radius[bu] - self._radius[bv]
+
     def clearances(
         self,
         q: ArrayLike,
@@ -222,65 +342,70 @@ class World:
     ) -> Clearances:
         """Signed distances of every body-obstacle pair and every platform pair at q, time t [s].
 
-        With ``cutoff`` [m], only pairs with distance < cutoff are returned (FCL broad phase skips
+        With ``cutoff`` [m], only pairs with distance < cutoff are returned (the broad phase skips
         far pairs). ``gradients=True`` fills ``grad_q`` (P, 5N): d(distance)/dq = n^T (J_body -
-        J_other) at the witness points.
+        J_other) at the witness points. Rows: body-obstacle pairs ordered by (body, obstacle),
+        then platform pairs ordered by (robot, other).
         """
         qq = self._check_q(q)
-        t = float(t)
-        if not math.isfinite(t):
-            raise GeometryError(f"time t must be finite, got {t}")
-        kin = self._kinematics(qq)
-        shapes = self._body_shapes(kin)
-        obs = self._obstacle_shapes(t)
+        t = self._check_t(t)
         if cutoff is None:
-            pairs: list[tuple[int, int]] = [
-                (b, o) for b in range(len(shapes)) for o in range(len(obs))
-            ]
+            limit = _INF
         else:
-            cutoff = float(cutoff)
-            if math.isnan(cutoff):
+            limit = float(cutoff)
+            if math.isnan(limit):
                 raise GeometryError("cutoff must be a number [m] or None, got NaN")
-            if obs:
-                bp = self.broadphase
-                bp.update_bodies(kin, self._centroid(kin))
-                bp.update_obstacles(obs, max(cutoff, 0.0) + 1e-6, t, self._moving)
-                pairs = bp.candidates()
-            else:
-                pairs = []
+        kin, cen = self._pose(qq)
         rows: list[tuple] = []
-        bb, ob = bounds(shapes), self._obstacle_bounds(t)
-        if cutoff is not None:  # mid phase: bounding circles and heights give a lower bound
-            pairs = [(b, o) for b, o in pairs if lower_bound(bb[b], ob[o]) < cutoff]
-        for b, o in pairs:
-            sa, so = shapes[b], obs[o]
-            d, pa, pb, n = prism_distance(
-                *sa, *so, disjoint=cores_apart(bb[b], ob[o], sa[1], so[1])
-            )
-            if cutoff is None or d < cutoff:
-                kind, i = self.bodies[b]
-                rows.append((d, kind, i, o, False, pa, pb, n, b, -1))
+        n_o = len(self.obstacles)
+        if n_o:
+            flat, apart = self._candidates(kin, cen, t, limit)
+            shapes: dict[int, Prism] = {}
+            bodies = self.bodies
+            for k, hint in zip(flat, apart):
+                b, o = divmod(k, n_o)
+                sa = shapes.get(b)
+                if sa is None:
+                    sa = shapes[b] = self._body_prism(b, kin)
+                d, pa, pb, n = prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)
+                if d < limit or limit == _INF:
+                    kind, i = bodies[b]
+                    rows.append((d, kind, i, o, False, pa, pb, n, b, -1))
         if self.platform_pairs:
-            idx = self._platform_idx
-            for u in range(len(idx)):
-                for v in range(u + 1, len(idx)):
-                    d, pa, pb, n = prism_distance(*shapes[idx[u]], *shapes[idx[v]])
-                    if cutoff is None or d < cutoff:
-                        rows.append((d, "platform", u, v, True, pa, pb, n, idx[u], idx[v]))
+            for u, v, bu, bv in self._platform_pairs:
+                if limit != _INF and self._platform_bound(kin, u, v, bu, bv) >= limit + _SLACK:
+                    continue
+                d, pa, pb, n = prism_distance(*self._body_prism(bu, kin), *self._body_prism(bv, kin))
+                if d < limit or limit == _INF:
+                    rows.append((d, "platform", u, v, True, pa, pb, n, bu, bv))
         return self._assemble(rows, kin, gradients)
 
     def _assemble(self, rows: list[tuple], kin: list[tuple], gradients: bool) -> Clearances:
         p = len(rows)
-        res = Clearances(
-            distance=np.array([r[0] for r in rows], dtype=float),
-            kind=np.array([r[1] for r in rows], dtype="<U8"),
-            robot=np.array([r[2] for r in rows], dtype=int),
-            other=np.array([r[3] for r in rows], dtype=int),
-            is_robot_pair=np.array([r[4] for r in rows], dtype=bool),
-            p_body=np.array([r[5] for r in rows], dtype=float).reshape(p, 3),
-            p_other=np.array([r[6] for r in rows], dtype=float).reshape(p, 3),
-            normal=np.array([r[7] for r in rows], dtype=float).reshape(p, 3),
-        )
+        if p:
+            pts = np.array([r[5] + r[6] + r[7] for r in rows], dtype=float)
+            ids = np.array([(r[2], r[3], r[4]) for r in rows], dtype=int)
+            res = Clearances(
+                distance=np.array([r[0] for r in rows], dtype=float),
+                kind=np.array([r[1] for r in rows], dtype="<U8"),
+                robot=ids[:, 0],
+                other=ids[:, 1],
+                is_robot_pair=ids[:, 2].astype(bool),
+                p_body=pts[:, 0:3],
+                p_other=pts[:, 3:6],
+                normal=pts[:, 6:9],
+            )
+        else:
+            res = Clearances(
+                distance=np.empty(0),
+                kind=np.empty(0, dtype="<U8"),
+                robot=np.empty(0, dtype=int),
+                other=np.empty(0, dtype=int),
+                is_robot_pair=np.empty(0, dtype=bool),
+                p_body=np.empty((0, 3)),
+                p_other=np.empty((0, 3)),
+                normal=np.empty((0, 3)),
+            )
         if gradients:
             g = np.zeros((p, DOF_PER_ROBOT * self._n))
             for k, r in enumerate(rows):
@@ -309,37 +434,172 @@ class World:
         res = self.clearances(model.q_from_z(zz), t=t, cutoff=cutoff, gradients=gradients)
         if gradients:
             assert res.grad_q is not None
-            res.grad_z = res.grad_q @ model.dq_dz(zz)
+            # nothing close (common far from obstacles): skip the Jacobian
+            res.grad_z = res.grad_q @ model.dq_dz(zz) if len(res) else np.zeros((0, zz.size))
         return res
 
     def min_clearance(self, q: ArrayLike, t: float = 0.0) -> float:
-        """Smallest signed distance over all pairs [m] (inf if there are none)."""
+        """Smallest signed distance over all pairs [m] (inf if there are none).
+
+        Branch and bound: exact distances in increasing order of the pairs' lower bounds, stopping
+        when no remaining bound is below the best distance found."""
         qq = self._check_q(q)
-        t = float(t)
-        kin = self._kinematics(qq)
-        shapes = self._body_shapes(kin)
-        obs = self._obstacle_shapes(t)
-        best = math.inf
+        t = self._check_t(t)
+        kin, cen = self._pose(qq)
+        best = _INF
+        n_o = len(self.obstacles)
+        if n_o:
+            pb = self.bounds
+            dist = pb.distances(cen, t)
+            lbc = pb.coarse(dist).ravel()
+            dist = dist.ravel()
+            k = int(lbc.argmin())
+            b, o = divmod(k, n_o)
+            hint = pb.refine(k, float(dist[k]))[1]
+            best = prism_distance(
+                *self._body_prism(b, kin), *self._obstacle_prism(o, t), disjoint=hint
+            )[0]
+            cand = (lbc < best).nonzero()[0]
+            if cand.size > 1:
+                cand = cand[np.argsort(lbc[cand], kind="stable")]
+            shapes: dict[int, Prism] = {}
+            for k, coarse, dk in zip(cand.tolist(), lbc[cand].tolist(), dist[cand].tolist()):
+                if coarse >= best:
+                    break
+                lb, hint = pb.refine(k, dk)
+                if lb >= best:
+                    continue
+                b, o = divmod(k, n_o)
+                sa = shapes.get(b)
+                if sa is None:
+                    sa = shapes[b] = self._body_prism(b, kin)
+                d = prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)[0]
+                if d < best:
+                    best = d
         if self.platform_pairs:
-            idx = self._platform_idx
-            for u in range(len(idx)):
-                for v in range(u + 1, len(idx)):
-                    best = min(best, prism_distance(*shapes[idx[u]], *shapes[idx[v]])[0])
-        # branch and bound: exact distances in increasing order of their lower bounds
-        bb, ob = bounds(shapes), self._obstacle_bounds(t)
-        queue = sorted(
-            (lower_bound(bb[b], ob[o]), b, o) for b in range(len(bb)) for o in range(len(ob))
-        )
-        for lb, b, o in queue:
-            if lb >= best:
-                break
-            hint = cores_apart(bb[b], ob[o], shapes[b][1], obs[o][1])
-            best = min(best, prism_distance(*shapes[b], *obs[o], disjoint=hint)[0])
+            for (u, v, bu, bv), cyl in zip(self._platform_pairs, self._platform_cyl):
+                if cyl is not None:  # exactly what prism_distance computes for two cylinders
+                    (xu, yu), (xv, yv) = kin[u][0], kin[v][0]
+                    d = max(math.hypot(xu - xv, yu - yv) - cyl[0] - cyl[1], cyl[2])
+                elif self._platform_bound(kin, u, v, bu, bv) < best:
+                    d = prism_distance(*self._body_prism(bu, kin), *self._body_prism(bv, kin))[0]
+                else:
+                    continue
+                if d < best:
+                    best = d
         return best
 
+    def min_clearance_z(self, z: ArrayLike, model: Any, t: float = 0.0) -> float:
+        """:meth:`min_clearance` at q = model.q_from_z(z) (a
+        :class:`~npd_mpc.reduced.ReducedModel`) [m]."""
+        zz = np.asarray(z, dtype=float)
+        if not np.all(np.isfinite(zz)):
+            raise GeometryError("z must be finite (no NaN/inf)")
+        return self.min_clearance(model.q_from_z(zz), t)
+
     def in_collision(self, q: ArrayLike, t: float = 0.0) -> bool:
-        """True if any pair penetrates (signed distance < 0); uses the broad phase."""
-        return len(self.clearances(q, t, cutoff=0.0)) > 0
+        """True if any pair penetrates (signed distance < 0); stops at the first one found."""
+        qq = self._check_q(q)
+        t = self._check_t(t)
+        kin, cen = self._pose(qq)
+        n_o = len(self.obstacles)
+        if n_o:
+            flat, apart = self._candidates(kin, cen, t, 0.0)
+            for k, hint in zip(flat, apart):
+                b, o = divmod(k, n_o)
+                sa = self._body_prism(b, kin)
+                if prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)[0] < 0.0:
+                    return True
+        if self.platform_pairs:
+            for u, v, bu, bv in self._platform_pairs:
+                if self._platform_bound(kin, u, v, bu, bv) < _SLACK:
+                    sa, sb = self._body_prism(bu, kin), self._body_prism(bv, kin)
+                    if prism_distance(*sa, *sb)[0] < 0.0:
+                        return True
+        return False
+
+    def swept_clearances(
+        self,
+        q: ArrayLike,
+        displacements: ArrayLike,
+        times: ArrayLike | None = None,
+        t0: float = 0.0,
+        bodies: ArrayLike | None = None,
+    ) -> FloatArray:
+        """Exact minimum signed distance [m] of every body to every obstacle while the formation at
+        ``q`` translates rigidly along a polyline, shape (B, O) (rows in :attr:`bodies` order).
+
+        The formation is at ``q`` shifted by ``displacements[k]`` (K, 2) [m] at time ``t0 +
+        times[k]`` [s] and moves straight (at constant velocity) between samples; obstacles move
+        with their own velocities. Relative to an obstacle, a body then sweeps one straight
+        segment per interval, and the set a rounded prism sweeps along a segment is again a
+        rounded prism (core: the convex hull of the core and its translate,
+        :func:`~.analytic.swept_core`), so each interval costs one exact prism distance.
+
+        Parameters
+        ----------
+        q:
+            Configuration (5N,) at displacement (0, 0) (``displacements[0]`` is usually 0).
+        displacements:
+            (K, 2) rigid translations [m], K >= 1 (K = 1: a single pose, no motion).
+        times:
+            (K,) times [s] after ``t0``; needed only if some obstacle moves.
+        t0:
+            Time [s] at which the obstacles are taken (``times`` are relative to it).
+        bodies:
+            Optional boolean mask (B,): only those rows are computed, the others are ``inf``.
+
+        Exact where the body stays clear; if some pose penetrates, the value is negative (the
+        penetration of the swept set, at least as deep as any single pose's). Platform pairs are
+        unaffected by a rigid translation and are not part of the result.
+        """
+        kin = self._kinematics(self._check_q(q))
+        t0 = self._check_t(t0, "t0")
+        disp = np.asarray(displacements, dtype=float)
+        if disp.ndim != 2 or disp.shape[1] != 2 or disp.shape[0] < 1:
+            raise GeometryError(
+                f"displacements must be a (K, 2) array with K >= 1 [m], got shape {disp.shape}"
+            )
+        if not np.all(np.isfinite(disp)):
+            raise GeometryError("displacements must be finite (no NaN/inf)")
+        if times is None:
+            if self._moving:
+                raise GeometryError("times are needed when some obstacle moves (a (K,) array [s])")
+            ts = np.zeros(disp.shape[0])
+        else:
+            ts = np.asarray(times, dtype=float)
+            if ts.shape != (disp.shape[0],) or not np.all(np.isfinite(ts)):
+                raise GeometryError(
+                    f"times must be a finite ({disp.shape[0]},) array [s], got shape {ts.shape}"
+                )
+        n_b = len(self.bodies)
+        mask = np.ones(n_b, dtype=bool) if bodies is None else np.asarray(bodies, dtype=bool)
+        if mask.shape != (n_b,):
+            raise GeometryError(f"bodies must be a boolean mask of shape ({n_b},), got {mask.shape}")
+        shapes = self._body_shapes(kin)
+        obstacles = self._obstacle_shapes(t0)
+        out = np.full((n_b, len(obstacles)), np.inf)
+        rows = np.flatnonzero(mask).tolist()
+        swept: dict[tuple[float, float], list[list]] = {}  # per obstacle velocity: swept cores
+        for k, (core_b, rb, b0, b1, sb) in enumerate(obstacles):
+            vel = self.obstacles[k].velocity
+            cores = swept.get(vel)
+            if cores is None:
+                rel = (disp - np.outer(ts, vel)).tolist()  # translation relative to the obstacle
+                segs = list(zip(rel[:-1], rel[1:])) or [(rel[0], rel[0])]
+                cores = swept[vel] = [
+                    [swept_core(shapes[b][0], x0, y0, x1, y1) for (x0, y0), (x1, y1) in segs]
+                    for b in range(n_b)
+                ]
+            for b in rows:
+                _, ra, a0, a1, sa = shapes[b]
+                best = _INF
+                for core in cores[b]:
+                    d = prism_distance(core, ra, a0, a1, sa, core_b, rb, b0, b1, sb)[0]
+                    if d < best:
+                        best = d
+                out[b, k] = best
+        return out
 
     def time_to_contact(
         self,

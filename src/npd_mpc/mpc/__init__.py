@@ -1,22 +1,72 @@
 """MPC over the reduced locked-mode dynamics with OSQP (SQP/RTI) and IPOPT backends.
 
+Modules: :mod:`.settings` (the ``[strategy]`` table), :mod:`.problem` (horizon, cost, linearised
+dynamics and constraints, the QP matrices — no solver), :mod:`.clearance` (linearised geometry
+clearances over the horizon), :mod:`.backend` (per-solve result, outer loop), :mod:`.osqp_` and
+:mod:`.casadi_` (the two backends), :mod:`.controller` (closed loop with fallbacks),
+:mod:`.plan` (offline long-horizon planning).
+
 ``build_mpc_controller(scenario, solver)`` is the entry point used by the strategies layer.
+The heavier classes are imported lazily (``npd_mpc.mpc.MpcProblem`` etc. still work), so that
+reading a scenario file only loads :mod:`.settings`.
 """
 
 from __future__ import annotations
 
+import importlib
 from typing import TYPE_CHECKING, Any
 
 from .settings import MpcSettings
 
 if TYPE_CHECKING:  # pragma: no cover
-    from ..simulate import Controller
+    from .backend import SolveResult
+    from .casadi_ import IpoptBackend
+    from .clearance import ClearanceModel
+    from .controller import MpcController
+    from .osqp_ import OsqpBackend
+    from .plan import PlanOutcome, plan_scenario
+    from .problem import ClearanceRows, MpcProblem, QpData, Reference
 
-__all__ = ["MpcSettings", "build_mpc_controller"]
+__all__ = [
+    "ClearanceModel",
+    "ClearanceRows",
+    "IpoptBackend",
+    "MpcController",
+    "MpcProblem",
+    "MpcSettings",
+    "OsqpBackend",
+    "PlanOutcome",
+    "QpData",
+    "Reference",
+    "SolveResult",
+    "build_mpc_controller",
+    "plan_scenario",
+]
+
+_LAZY = {
+    "ClearanceModel": "clearance",
+    "ClearanceRows": "problem",
+    "IpoptBackend": "casadi_",
+    "MpcController": "controller",
+    "MpcProblem": "problem",
+    "OsqpBackend": "osqp_",
+    "PlanOutcome": "plan",
+    "QpData": "problem",
+    "Reference": "problem",
+    "SolveResult": "backend",
+    "plan_scenario": "plan",
+}
 
 
-def build_mpc_controller(scenario: Any, solver: str | None = None) -> Controller:
-    """The closed-loop MPC controller for ``scenario`` (solver 'osqp' / 'ipopt' or from settings)."""
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
+def build_mpc_controller(scenario: Any, solver: str | None = None) -> MpcController:
+    """The closed-loop MPC controller for ``scenario`` (solver 'osqp' / 'ipopt', 'mpc-osqp' /
+    'mpc-ipopt', or None: the scenario's ``[strategy]`` solver, else osqp)."""
     from .controller import build_mpc_controller as _build
 
     return _build(scenario, solver)

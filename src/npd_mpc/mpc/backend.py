@@ -139,7 +139,8 @@ class Backend(ABC):
         w_best: FloatArray | None = None
         rows = None
         sqp = 0
-        for sqp in range(1, iterations + 1):
+        for _ in range(iterations):
+            sqp += 1
             t = time.perf_counter()
             rows = self.clearance.rows(zbar, t0, pr.step)
             timing["clearance"] += time.perf_counter() - t

@@ -44,7 +44,7 @@ class IpoptBackend(Backend):
         pr = self.problem
         s = pr.settings
         lay = pr.layout
-        h, nz, nu, kp, n = lay.horizon, lay.n_z, lay.n_u, lay.k_pairs, pr.n
+        h, nz, kp, n = lay.horizon, lay.n_z, lay.k_pairs, pr.n
         w = ca.SX.sym("w", lay.n_w)
         qv = ca.SX.sym("qv", lay.n_w)
         grad = ca.SX.sym("grad", nz * kp * h)
@@ -172,7 +172,7 @@ class IpoptBackend(Backend):
         lay = pr.layout
         t = time.perf_counter()
         grad = np.where(rows.active[:, :, None], rows.grad, 0.0)
-        lo_c = s.margin - rows.distance + rows.linear_offset(zbar)
+        lo_c = s.margin + s.sample_backoff - rows.constant(zbar)
         lo_c = np.where(rows.active, lo_c, -INF)
         p = np.concatenate([pr.q_vector(ref), grad.ravel()])
         lbx, ubx = self._bounds(z0.copy(), zbar.copy(), ubar)

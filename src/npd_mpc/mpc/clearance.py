@@ -7,6 +7,10 @@ be) with a cut-off; the K nearest pairs with a horizontal gradient become the ro
 (a low obstacle under an arm) have a zero gradient and are skipped: no input changes them. Fewer
 than K pairs leave padded, inactive rows.
 
+Corner cutting between samples: with ``midpoints`` the rows of each stage point are also
+imposed half-way to its neighbours (a supporting half-space of a convex obstacle keeps every point
+beyond it clear), which bounds the dip between samples without extra queries.
+
 Pair selection near the horizon: a stage whose formation bounding circle is farther than the
 cut-off from every obstacle's bounding circle is not queried at all. Platform-platform pairs of
 cylindrical platforms are exact disc distances evaluated for the whole horizon in one CasADi call;
@@ -46,8 +50,13 @@ class ClearanceModel:
     cutoff: pairs farther than this [m] are ignored (should exceed margin + the distance a body
         can travel in one SQP step).
     robot_pairs: keep platform-platform pairs.
-    midpoints: also rows half-way between stages (then 2K rows per stage interval).
+    midpoints: also rows half-way between stages (then 2K rows per stage interval): the affine
+        rows of the two adjacent stage points imposed at the midpoint. For a convex obstacle a
+        row is a supporting half-space of the inflated obstacle, so it keeps the midpoint clear
+        too (to first order in the body's motion); no extra query is made.
     margin: the required clearance [m] (pairs vertically apart by more can never bind).
+    refresh, fresh_stages, reuse_radius: reuse of rows between calls (see :meth:`rows`);
+        ``refresh = 1`` queries every point on every call.
     """
 
     def __init__(
@@ -59,6 +68,9 @@ class ClearanceModel:
         robot_pairs: bool = True,
         midpoints: bool = False,
         margin: float = 0.0,
+        refresh: int = 1,
+        fresh_stages: int = 3,
+        reuse_radius: float = 0.05,
     ) -> None:
         self.world = world
         self.model = model
@@ -67,9 +79,12 @@ class ClearanceModel:
         self.robot_pairs = bool(robot_pairs) and world is not None and world.platform_pairs
         self.midpoints = bool(midpoints)
         self.margin = float(margin)
-        #: midpoints are queried only next to a stage point with an obstacle pair this close [m]
-        self.midpoint_cutoff = self.margin + 0.3
         self.evaluations = 0
+        self.reused = 0
+        self.refresh = int(refresh)
+        self.fresh_stages = int(fresh_stages)
+        self.reuse_radius = float(reuse_radius)
+        self._cache: dict[int, tuple] = {}
         self._obstacle_world = None
         self._disc_radii: FloatArray | None = None
         if world is not None:
@@ -182,38 +197,68 @@ class ClearanceModel:
         return d, g, pairs
 
     # ------------------------------------------------------------------ rows
+    def reset(self) -> None:
+        """Forget the rows kept for reuse (a new run)."""
+        self._cache = {}
+
     def rows(self, zz: FloatArray, t0: float, step: float) -> ClearanceRows:
-        """Rows for the stage intervals of the predicted states ``zz`` (H+1, n_z) from ``t0`` [s]."""
+        """Rows for the stage intervals of the predicted states ``zz`` (H+1, n_z) from ``t0`` [s].
+
+        With ``refresh`` > 1, a point whose rows were computed by the previous call at the same
+        time [s] and within ``reuse_radius`` of it (every entry of z) keeps those affine rows
+        (they are exact at their own linearisation point) for up to ``refresh`` calls, except the
+        first ``fresh_stages`` stages, which are always queried."""
         h = zz.shape[0] - 1
         n_z = zz.shape[1]
         kp = self.k_pairs
         out = ClearanceRows.empty(h, self.rows_per_stage, n_z, self.theta)
         out.labels = [[] for _ in range(h)]
         out.point = zz.copy()
+        out.offset = np.zeros((h, self.rows_per_stage))
         if self.world is None:
             return out
+        old, self._cache = self._cache, {}
         discs = self.disc_pair_rows(zz[1:]) if self._disc_pairs is not None else None
-        near_obstacle = np.zeros(h + 1, dtype=bool)  # a stage point with an obstacle pair close
+        stage_cands: list[tuple[list, list, list]] = []
         for k in range(h):
             t = t0 + (k + 1) * step
-            cand = self._query(zz[k + 1], t)
-            near_obstacle[k + 1] = bool(cand[0]) and min(cand[0]) < self.midpoint_cutoff
+            z = zz[k + 1]
+            cand = self._cached_query(old, z, t, k + 1 <= self.fresh_stages)
             if discs is not None:
                 d, g, pairs = discs
-                near = d[k] < self.cutoff
-                cand[0].extend(d[k][near].tolist())
-                cand[1].extend(g[k][near])
-                cand[2].extend(f"platform{i}-platform{j}" for (i, j), m in zip(pairs, near) if m)
-            self._fill(out, k, 0, cand)
+                near = np.flatnonzero(d[k] < self.cutoff)
+                cand = (cand[0] + [float(d[k, j] - g[k, j] @ z) for j in near],
+                        cand[1] + [g[k, j] for j in near],
+                        cand[2] + [f"platform{pairs[j][0]}-platform{pairs[j][1]}" for j in near])
+            stage_cands.append(cand)
+            self._fill(out, k, 0, cand, z)
         if self.midpoints:
-            # stage 0 is the measured state: query the first midpoint when stage 1 is close
-            near_obstacle[0] = near_obstacle[1]
-            for k in np.flatnonzero(near_obstacle[:-1] | near_obstacle[1:]):
-                zm = 0.5 * (zz[k] + zz[k + 1])
-                self._fill(out, int(k), kp, self._query(zm, t0 + (k + 0.5) * step))
+            # midpoint rows reuse the affine rows (supporting half-spaces) of the two adjacent
+            # stage points, imposed half-way: no extra geometry query
+            for k in range(h):
+                prev = stage_cands[k - 1] if k > 0 else ([], [], [])
+                cur = stage_cands[k]
+                cand = (prev[0] + cur[0], prev[1] + cur[1],
+                        [f"{lab}@mid" for lab in prev[2] + cur[2]])
+                self._fill(out, k, kp, cand, 0.5 * (zz[k] + zz[k + 1]))
         return out
 
+    def _cached_query(self, old: dict, z: FloatArray, t: float, fresh: bool) -> tuple:
+        key = round(t * 1e6)
+        hit = None if fresh or self.refresh <= 1 else old.get(key)
+        if hit is not None:
+            zp, cand, age = hit
+            if age + 1 < self.refresh and float(np.max(np.abs(z - zp))) <= self.reuse_radius:
+                self._cache[key] = (zp, cand, age + 1)
+                self.reused += 1
+                return cand
+        cand = self._query(z, t)
+        self._cache[key] = (z.copy(), cand, 0)
+        return cand
+
     def _query(self, z: FloatArray, t: float) -> tuple[list, list, list]:
+        """(constants c, gradients, labels) of the obstacle pairs near z at time t, with
+        distance ~ c + grad^T z."""
         if not self._near(z, t):
             return [], [], []
         res = self._obstacle_world.clearances_z(  # type: ignore[union-attr]
@@ -232,16 +277,22 @@ class ClearanceModel:
                        bool(res.is_robot_pair[j]))
             for j in idx
         ]
-        return res.distance[idx].tolist(), list(g[idx]), labels
+        consts = (res.distance[idx] - g[idx] @ z).tolist()
+        return consts, list(g[idx]), labels
 
-    def _fill(self, out: ClearanceRows, k: int, col: int, cand: tuple[list, list, list]) -> None:
-        dist, grads, labels = cand
-        if not dist:
+    def _fill(self, out: ClearanceRows, k: int, col: int, cand: tuple[list, list, list],
+              z: FloatArray) -> None:
+        consts, grads, labels = cand
+        if not consts:
             return
-        order = np.argsort(np.asarray(dist), kind="stable")[: self.k_pairs]
+        c = np.asarray(consts)
+        g = np.asarray(grads)
+        dist = c + g @ z
+        order = np.argsort(dist, kind="stable")[: self.k_pairs]
         m = order.size
-        out.distance[k, col : col + m] = np.asarray(dist)[order]
-        out.grad[k, col : col + m] = np.asarray(grads)[order]
+        out.distance[k, col : col + m] = dist[order]
+        out.grad[k, col : col + m] = g[order]
+        out.offset[k, col : col + m] = c[order]  # type: ignore[index]
         out.active[k, col : col + m] = True
         out.labels[k] += [labels[j] for j in order]
 

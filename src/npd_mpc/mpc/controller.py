@@ -129,11 +129,13 @@ class MpcController(Controller):
             clear = ClearanceModel(
                 self.world, model, self.settings.pairs_per_stage,
                 self.settings.cutoff + self.settings.margin, self.settings.robot_pairs,
-                self.settings.midpoints, self.settings.margin,
+                self.settings.midpoints, self.settings.margin, self.settings.clearance_refresh,
+                self.settings.fresh_stages, self.settings.reuse_radius,
             )
             self.backend = make_backend(self.solver, self.problem, clear)
         assert self.backend is not None
         self.backend.reset()
+        self.backend.clearance.reset()
         self._q0 = np.asarray(q0, dtype=float).copy()
         self._reset_state()
         self._plan_t = t0
@@ -153,12 +155,17 @@ class MpcController(Controller):
             u = np.zeros((h, nu))
             u[:, :2] = self.velocity
             return u
+        # the previous plan's inputs at the new stage times (linear between its stages, so a
+        # control period shorter than the prediction step shifts by a fraction of a stage)
         m = (t - self._plan_t) / self.problem.step  # type: ignore[union-attr]
-        idx = np.clip(np.rint(m + np.arange(h)).astype(int), 0, h - 1)
-        return self._plan_u[idx].copy()
+        pos = np.clip(m + np.arange(h), 0.0, h - 1.0)
+        i0 = np.floor(pos + 1e-9).astype(int)
+        i1 = np.minimum(i0 + 1, h - 1)
+        f = np.clip(pos - i0, 0.0, 1.0)[:, None]
+        return (1.0 - f) * self._plan_u[i0] + f * self._plan_u[i1]
 
     def _shift_count(self, t: float) -> int:
-        return int(np.rint((t - self._plan_t) / self.problem.step))  # type: ignore[union-attr]
+        return int(np.floor((t - self._plan_t) / self.problem.step + 0.5))  # type: ignore[union-attr]
 
     # ------------------------------------------------------------------ the step
     def __call__(self, t: float, q: FloatArray) -> FloatArray:
@@ -181,7 +188,8 @@ class MpcController(Controller):
             zbar = pr.rollout(z, ubar)
             if not np.all(np.isfinite(zbar)):
                 raise FloatingPointError("non-finite rollout")
-            res = be.solve(z, t, ref, zbar, ubar, s.sqp_iterations, s.tolerance)
+            iters = s.ipopt_outer if self.solver == "ipopt" else s.sqp_iterations
+            res = be.solve(z, t, ref, zbar, ubar, iters, s.tolerance)
         except Exception as e:  # a failed solve never ends the run
             res = SolveResult(
                 "failed", None, None, 0, 0, math.inf, math.inf, math.inf, math.nan, 0.0, 0.0, 0.0,

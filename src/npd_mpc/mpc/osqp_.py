@@ -97,7 +97,8 @@ class OsqpBackend(Backend):
         pr = self.problem
         t = time.perf_counter()
         # ADMM stops with residuals up to eps_abs: back the clearance rows off by as much
-        qp = pr.qp(z0, zbar, ubar, ref, rows, backoff=pr.settings.osqp_eps)
+        s = pr.settings
+        qp = pr.qp(z0, zbar, ubar, ref, rows, backoff=s.sample_backoff + s.osqp_eps)
         timing["linearise"] += time.perf_counter() - t
         t = time.perf_counter()
         x0 = pr.layout.join(zbar, ubar)
@@ -110,8 +111,14 @@ class OsqpBackend(Backend):
             if self._y is not None:
                 self._solver.warm_start(x=x0, y=self._y)
             else:
-                self._solver.warm_start(x=x0)
+                self._solver.warm_start(x=x0, y=np.zeros(pr.n_rows))
             res = self._solver.solve(raise_error=False)
+            if _STATUS.get(str(res.info.status)) != "solved" and self._y is not None:
+                # stale duals or an adapted rho can stall ADMM: retry once from the primal guess
+                # alone with the initial rho
+                self._solver.update_settings(rho=pr.settings.osqp_rho)
+                self._solver.warm_start(x=x0, y=np.zeros(pr.n_rows))
+                res = self._solver.solve(raise_error=False)
         except Exception as e:  # OSQP raises ValueError on non-finite data
             timing["solve"] += time.perf_counter() - t
             self.reset()

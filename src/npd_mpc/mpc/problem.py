@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -117,7 +116,8 @@ class ClearanceRows:
     z_{k+1}``: theta = 0 for the stage point z_{k+1}, 0.5 for the midpoint.
     ``distance`` (H, R) [m] at the linearisation point, ``grad`` (H, R, n_z) d(distance)/dz,
     ``active`` (H, R) bool (inactive rows are padding). ``labels`` names the pairs (for logs);
-    ``point`` (H+1, n_z) the trajectory the rows were linearised at.
+    ``point`` (H+1, n_z) the trajectory the rows were linearised at, or ``offset`` (H, R) the
+    constants c of rows ``distance ~ c + grad^T zmix`` when rows come from different points.
     """
 
     distance: FloatArray
@@ -126,6 +126,7 @@ class ClearanceRows:
     theta: FloatArray
     labels: list[list[str]] = field(default_factory=list)
     point: FloatArray | None = None
+    offset: FloatArray | None = None
 
     @classmethod
     def empty(cls, horizon: int, rows: int, n_z: int, theta: ArrayLike | None = None) -> ClearanceRows:
@@ -147,10 +148,17 @@ class ClearanceRows:
         """grad^T (mixed point of zz) per row, (H, R)."""
         return np.einsum("hrn,hrn->hr", self.grad, self.mixed(zz))
 
+    def constant(self, zbar: FloatArray) -> FloatArray:
+        """c (H, R) of the affine rows  distance(z) ~ c + grad^T zmix: ``offset`` when the rows
+        carry their own linearisation points, else from ``point`` (or ``zbar``)."""
+        if self.offset is not None:
+            return self.offset
+        base = zbar if self.point is None else self.point
+        return self.distance - self.linear_offset(base)
+
     def predicted(self, zz: FloatArray) -> FloatArray:
         """Linearised distances (H, R) [m] at states zz (H+1, n_z)."""
-        base = zz if self.point is None else self.point
-        return self.distance + self.linear_offset(zz) - self.linear_offset(base)
+        return self.constant(zz) + self.linear_offset(zz)
 
     @property
     def min_distance(self) -> float:
@@ -165,7 +173,7 @@ class QpData:
     P: sp.csc_matrix
     q: FloatArray
     A: sp.csc_matrix
-    l: FloatArray
+    l: FloatArray  # noqa: E741 - OSQP's name for the lower bounds
     u: FloatArray
     row_blocks: dict[str, slice]
 
@@ -461,7 +469,7 @@ class MpcProblem:
 
         ``backoff`` [m] tightens the clearance rows (e.g. by the QP solver's tolerance)."""
         s, lay, n = self.settings, self.layout, self.n
-        h, nz, nu, kp = lay.horizon, lay.n_z, lay.n_u, lay.k_pairs
+        h, nu, kp = lay.horizon, lay.n_u, lay.k_pairs
         z0 = np.asarray(z0, dtype=float)
         stage, state = self.evaluate(zbar, ubar)
         f_next, a_nz, b_nz, g, gz_nz, gu_nz = stage
@@ -507,7 +515,7 @@ class MpcProblem:
         hi[rg] = (lim - base).ravel()
         # clearance rows: grad^T zmix + s >= margin - d + grad^T zmix_bar
         rc = self.row_blocks["clearance"]
-        lo_c = s.margin + backoff - clear.distance + clear.linear_offset(zbar)
+        lo_c = s.margin + backoff - clear.constant(zbar)
         lo[rc] = np.where(clear.active, lo_c, -INF).ravel()
         ax = self._a_values(stage, state, clear)
         a_mat = sp.csc_matrix(

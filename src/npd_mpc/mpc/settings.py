@@ -19,47 +19,47 @@ class MpcSettings(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: Literal["mpc", "mpc-osqp", "mpc-ipopt"] = Field(
-        "mpc", description="Strategy kind; 'mpc-osqp' / 'mpc-ipopt' also fix the solver."
+        default="mpc", description="Strategy kind; 'mpc-osqp' / 'mpc-ipopt' also fix the solver."
     )
     solver: Literal["osqp", "ipopt"] = Field(
-        "osqp",
+        default="osqp",
         description="Backend: 'osqp' (sequential QPs, one per control step in closed loop) or "
         "'ipopt' (nonlinear programme through CasADi nlpsol). Overridden by kind mpc-osqp/-ipopt.",
     )
-    horizon: int = Field(20, ge=2, le=400, description="Number of prediction stages H.")
-    step: float = Field(0.1, gt=0.0, le=2.0, description="Prediction step [s].")
+    horizon: int = Field(default=20, ge=2, le=400, description="Number of prediction stages H.")
+    step: float = Field(default=0.1, gt=0.0, le=2.0, description="Prediction step [s].")
 
     # --- cost -------------------------------------------------------------------------------
     w_track: float = Field(
-        10.0, ge=0.0, description="Weight on (u_x, u_y) - commanded object velocity, [1/(m/s)^2]."
+        default=10.0, ge=0.0, description="Weight on (u_x, u_y) - commanded object velocity, [1/(m/s)^2]."
     )
     w_goal: float = Field(
-        0.0,
+        default=0.0,
         ge=0.0,
         description="Weight on the object-centre distance to the goal / current waypoint [1/m^2] "
         "(used only when the scenario gives a goal or waypoints).",
     )
     w_internal: float = Field(
-        0.1, ge=0.0, description="Weight on the internal-mode inputs |u^r|^2 + |u^t|^2."
+        default=0.1, ge=0.0, description="Weight on the internal-mode inputs |u^r|^2 + |u^t|^2."
     )
     w_rate: float = Field(
-        0.01, ge=0.0, description="Weight on input rates |u_k - u_{k-1}|^2 (all inputs)."
+        default=0.01, ge=0.0, description="Weight on input rates |u_k - u_{k-1}|^2 (all inputs)."
     )
     w_heading: float = Field(
-        0.5,
+        default=0.5,
         ge=0.0,
         description="Weight on sum_i wrap(phi_i - travel heading)^2, keeps platforms aligned [1/rad^2].",
     )
     w_terminal: float = Field(
-        1.0, ge=0.0, description="Multiplier of the heading term at the last stage."
+        default=1.0, ge=0.0, description="Multiplier of the heading term at the last stage."
     )
     w_slack: float = Field(
-        1000.0,
+        default=1000.0,
         gt=0.0,
         description="Exact L1 penalty per metre of clearance slack (soft obstacle constraints).",
     )
     w_prox: float = Field(
-        0.0,
+        default=0.0,
         ge=0.0,
         description="Proximal weight on |w - w_bar|^2 in each SQP subproblem (QP backend only): "
         "damps the step and conditions the QP for OSQP; it vanishes at convergence.",
@@ -67,73 +67,95 @@ class MpcSettings(BaseModel):
 
     # --- limits ------------------------------------------------------------------------------
     margin: float = Field(
-        0.02, ge=-0.5, le=5.0, description="Required clearance of every body pair [m]."
+        default=0.02, ge=-0.5, le=5.0, description="Required clearance of every body pair [m]."
     )
-    mu: float = Field(0.3, gt=0.0, description="Lower bound on every arm's body-frame X_i [m].")
+    mu: float = Field(default=0.3, gt=0.0, description="Lower bound on every arm's body-frame X_i [m].")
     alpha_limits: tuple[float, float] = Field(
-        (-3.0, 3.0), description="Bounds on the shoulder joints alpha_i [rad]."
+        default=(-3.0, 3.0), description="Bounds on the shoulder joints alpha_i [rad]."
     )
     beta_limits: tuple[float, float] = Field(
-        (-3.0, 3.0), description="Bounds on the elbow joints beta_i [rad]."
+        default=(-3.0, 3.0), description="Bounds on the elbow joints beta_i [rad]."
     )
-    u_max: float = Field(2.0, gt=0.0, description="Bound on |u_x|, |u_y| [m/s].")
+    u_max: float = Field(default=2.0, gt=0.0, description="Bound on |u_x|, |u_y| [m/s].")
     u_internal_max: float = Field(
-        3.0, gt=0.0, description="Bound on every |u^r_i| [rad/s] and |u^t_i| [1/s]."
+        default=3.0, gt=0.0, description="Bound on every |u^r_i| [rad/s] and |u^t_i| [1/s]."
     )
-    v_max: float = Field(2.0, gt=0.0, description="Bound on every platform speed |v_i| [m/s].")
-    w_max: float = Field(3.0, gt=0.0, description="Bound on every platform turn rate |w_i| [rad/s].")
+    v_max: float = Field(default=2.0, gt=0.0, description="Bound on every platform speed |v_i| [m/s].")
+    w_max: float = Field(default=3.0, gt=0.0, description="Bound on every platform turn rate |w_i| [rad/s].")
     joint_rate_max: float = Field(
-        3.0, gt=0.0, description="Bound on every joint rate |alpha_dot_i|, |beta_dot_i| [rad/s]."
+        default=3.0, gt=0.0, description="Bound on every joint rate |alpha_dot_i|, |beta_dot_i| [rad/s]."
     )
 
     # --- clearances --------------------------------------------------------------------------
     pairs_per_stage: int = Field(
-        8,
+        default=8,
         ge=1,
         le=200,
         description="Fixed number K of clearance rows per stage (the K nearest pairs; unused "
         "rows are padded inactive so the QP sparsity never changes).",
     )
     cutoff: float = Field(
-        0.75, gt=0.0, description="Pairs farther than this (plus the margin) are ignored [m]."
+        default=0.75, gt=0.0, description="Pairs farther than this (plus the margin) are ignored [m]."
     )
-    robot_pairs: bool = Field(True, description="Include platform-vs-platform pairs.")
+    robot_pairs: bool = Field(default=True, description="Include platform-vs-platform pairs.")
+    clearance_refresh: int = Field(
+        default=4,
+        ge=1,
+        le=20,
+        description="Closed loop: a predicted point's clearance rows may be reused for up to "
+        "this many control steps when the point moved less than reuse_radius (1: re-query every "
+        "point every step). The first fresh_stages stages are always re-queried.",
+    )
+    fresh_stages: int = Field(
+        default=3, ge=0, description="Stages always re-queried when rows are reused."
+    )
+    reuse_radius: float = Field(
+        default=0.1,
+        gt=0.0,
+        description="Largest change of any entry of z [m or rad] for which rows are reused.",
+    )
+    sample_backoff: float = Field(
+        default=1e-3,
+        ge=0.0,
+        description="Tightening of every clearance row for the corner cutting between the "
+        "constrained points (stage points and midpoints) [m].",
+    )
     midpoints: bool = Field(
-        True,
+        default=True,
         description="Also constrain the clearances half-way between prediction stages (K more "
         "rows per stage): bounds the corner cutting between samples to a quarter.",
     )
 
     # --- SQP / trust region ------------------------------------------------------------------
     trust_region: float = Field(
-        0.5, gt=0.0, description="Box trust region on each state change per SQP iteration."
+        default=0.5, gt=0.0, description="Box trust region on each state change per SQP iteration."
     )
     sqp_iterations: int = Field(
-        1,
+        default=1,
         ge=1,
         le=100,
         description="SQP iterations per control step (1 = real-time iteration).",
     )
     plan_iterations: int = Field(
-        30, ge=1, le=500, description="SQP / outer iterations when planning offline."
+        default=30, ge=1, le=500, description="SQP / outer iterations when planning offline."
     )
     tolerance: float = Field(
-        1e-4, gt=0.0, description="Convergence tolerance on the step norm when iterating."
+        default=1e-4, gt=0.0, description="Convergence tolerance on the step norm when iterating."
     )
 
     # --- OSQP --------------------------------------------------------------------------------
-    osqp_max_iter: int = Field(4000, ge=10, description="OSQP iteration cap per QP.")
-    osqp_eps: float = Field(1e-3, gt=0.0, description="OSQP absolute and relative tolerance.")
-    osqp_rho: float = Field(1.0, gt=0.0, description="OSQP initial ADMM step rho.")
+    osqp_max_iter: int = Field(default=4000, ge=10, description="OSQP iteration cap per QP.")
+    osqp_eps: float = Field(default=1e-3, gt=0.0, description="OSQP absolute and relative tolerance.")
+    osqp_rho: float = Field(default=1.0, gt=0.0, description="OSQP initial ADMM step rho.")
     osqp_rho_interval: int = Field(
-        25, ge=1, description="OSQP adaptive_rho_interval (fixed: deterministic runs)."
+        default=50, ge=1, description="OSQP adaptive_rho_interval (fixed: deterministic runs)."
     )
 
     # --- IPOPT -------------------------------------------------------------------------------
-    ipopt_max_iter: int = Field(100, ge=1, description="IPOPT iteration cap per NLP.")
-    ipopt_tol: float = Field(1e-6, gt=0.0, description="IPOPT convergence tolerance.")
+    ipopt_max_iter: int = Field(default=100, ge=1, description="IPOPT iteration cap per NLP.")
+    ipopt_tol: float = Field(default=1e-6, gt=0.0, description="IPOPT convergence tolerance.")
     ipopt_outer: int = Field(
-        1,
+        default=1,
         ge=1,
         le=50,
         description="Re-linearisations of the clearances per control step (IPOPT backend).",
@@ -141,38 +163,42 @@ class MpcSettings(BaseModel):
 
     # --- failure handling --------------------------------------------------------------------
     max_fallback_steps: int = Field(
-        5,
+        default=5,
         ge=0,
         description="Control steps the shifted previous plan may be replayed after failed "
         "solves before the controller commands a safe stop (all inputs zero).",
     )
     max_violation: float = Field(
-        0.05,
+        default=0.05,
         gt=0.0,
         description="A solve whose predicted clearance slack or constraint violation exceeds this "
         "is treated as failed [m].",
     )
     stall_time: float = Field(
-        3.0,
+        default=3.0,
         gt=0.0,
         description="If the plans make less than blocked_progress of the commanded progress (or "
         "the applied object speed stays below stall_speed) this long while motion is commanded, "
         "the path is blocked: the controller ends the run in a safe stop [s].",
     )
     blocked_progress: float = Field(
-        0.2,
+        default=0.2,
         ge=0.0,
         le=1.0,
         description="Fraction of the commanded travel over the horizon below which a plan counts "
         "as blocked.",
     )
     stall_speed: float = Field(
-        0.02, ge=0.0, description="Object speed below which the team counts as stalled [m/s]."
+        default=0.02, ge=0.0, description="Object speed below which the team counts as stalled [m/s]."
     )
     goal_tolerance: float = Field(
-        0.05, gt=0.0, description="Distance at which a waypoint / the goal counts as reached [m]."
+        default=0.05, gt=0.0, description="Distance at which a waypoint / the goal counts as reached [m]."
     )
-    seed: int = Field(0, description="Seed of any randomised choice (kept for reproducibility).")
+    seed: int = Field(
+        default=0,
+        description="Seed of randomised choices. The MPC makes none (runs are deterministic); "
+        "kept so batch tools can record one per run.",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> MpcSettings:

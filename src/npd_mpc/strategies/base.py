@@ -154,7 +154,9 @@ def swept_clearances(
     """Minimum signed distance [m] of every body (rows, ``world.bodies`` order) to every obstacle
     (columns) while the formation at ``q`` translates rigidly with ``velocity`` [m/s] for
     ``duration`` [s] from time ``t0`` (obstacles move with their own velocities). Shape (B, O);
-    with a boolean mask ``bodies`` (B,) only those rows are computed (the others are inf)."""
+    with a boolean mask ``bodies`` (B,) only those rows are computed (the others are inf).
+    Exact where the body stays clear; if some pose penetrates, the value is negative (the
+    penetration of the swept set, deeper than any single pose's)."""
     v = np.asarray(velocity, dtype=float)
     return swept_path_clearances(world, q, np.array([[0.0, 0.0], v * duration]),
                                  np.array([0.0, duration]), t0, bodies)

@@ -194,7 +194,6 @@ class ReconfigurationController(Controller):
 
     def __call__(self, t: float, q: FloatArray) -> FloatArray:
         assert self.plan is not None, "reset() plans before the first call"
-        n = self.team.n_robots
         u = np.zeros(self.team.n_u)
         u[:2] = self.velocity
         Y = arm_points(self.team, q)[:, 1]
@@ -205,7 +204,6 @@ class ReconfigurationController(Controller):
                 self._switch[i] = t
                 continue
             u[2 + i] = self.gamma * err
-        del n
         return u
 
     def info(self) -> dict[str, Any]:
