@@ -129,6 +129,20 @@ def _stats(ms: np.ndarray) -> dict[str, Any]:
     }
 
 
+def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Figures of repeated runs of one backend: step-time statistics over all their steps, worst
+    clearance and grasp error."""
+    ms = np.concatenate([r["times_ms"] for r in runs])
+    out = dict(runs[0])
+    out.update(
+        steps=int(ms.size), median_ms=float(np.median(ms)), p95_ms=float(np.percentile(ms, 95)),
+        max_ms=float(ms.max()), min_clearance=min(r["min_clearance"] for r in runs),
+        grasp_error=max(r["grasp_error"] for r in runs), failures=sum(r["failures"] for r in runs),
+        status=",".join(sorted({r["status"] for r in runs})),
+    )
+    return out
+
+
 def run(scenario: Scenario, backend: str, steps: int) -> dict[str, Any]:
     """Closed loop of ``steps`` control periods with ``backend``; returns the figures."""
     team = scenario.build_team()
@@ -142,7 +156,12 @@ def run(scenario: Scenario, backend: str, steps: int) -> dict[str, Any]:
     res = simulate(team, scenario.q0_array(), ctrl, steps * scenario.control_period,
                    dt=scenario.dt, control_period=scenario.control_period, world=world)
     out = ctrl.summary()
+    if backend == "do-mpc":
+        times = np.array(ctrl.times) * 1e3
+    else:
+        times = np.array([r["solve_ms"] for r in ctrl.results])
     return {
+        "times_ms": times,
         "backend": backend,
         "status": res.status,
         "steps": len(res.control_steps),
@@ -195,6 +214,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default=str(ROOT / "scenarios" / "bench-standard.toml"))
     ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="closed-loop runs per backend, interleaved (statistics pool all steps)")
     ap.add_argument("--backends", nargs="+", default=["osqp", "ipopt", "do-mpc"])
     ap.add_argument("--scaling", action="store_true", help="also time N = 3, 6, 12 and H = 10, 20, 40")
     ap.add_argument("--out", help="also write the tables as Markdown to this file")
@@ -202,20 +223,28 @@ def main(argv: list[str] | None = None) -> int:
     sc = load_scenario(args.scenario)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, " \
               f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
+    load = "n/a" if not hasattr(os, "getloadavg") else ", ".join(f"{v:.2f}" for v in os.getloadavg())
+    machine += f"; load average at start {load}"
     print(f"machine: {machine}")
-    rows = []
-    for b in args.backends:
-        if b == "do-mpc":
-            try:
-                import do_mpc  # noqa: F401
-            except ImportError:
-                print("do-mpc is not installed: `.venv/bin/pip install -e '.[bench]'`", file=sys.stderr)
-                continue
-        rows.append(run(sc, b, args.steps))
-        print(f"  {b}: median {rows[-1]['median_ms']:.2f} ms", flush=True)
+    backends = list(args.backends)
+    if "do-mpc" in backends:
+        try:
+            import do_mpc  # noqa: F401
+        except ImportError:
+            print("do-mpc is not installed: `.venv/bin/pip install -e '.[bench]'`", file=sys.stderr)
+            backends.remove("do-mpc")
+    # repeats interleave the backends, so a change of machine load hits all of them alike
+    per: dict[str, list[dict[str, Any]]] = {b: [] for b in backends}
+    for rep in range(args.repeat):
+        for b in backends:
+            per[b].append(run(sc, b, args.steps))
+            print(f"  {b} (run {rep + 1}): median {per[b][-1]['median_ms']:.2f} ms", flush=True)
+    rows = [pooled(per[b]) for b in backends]
     ref = next((r["median_ms"] for r in rows if r["backend"] == "do-mpc"), None)
-    text = [f"# MPC benchmark ({sc.name}, {args.steps} closed-loop steps)", "", f"Machine: {machine}",
-            "", table(rows, ref)]
+    cmd = "benchmarks/bench_mpc.py " + " ".join(argv if argv is not None else sys.argv[1:])
+    text = [f"# MPC benchmark ({sc.name}, {args.steps} closed-loop steps x {args.repeat} runs)",
+            "", f"Machine: {machine}", "", f"Command: `.venv/bin/python {cmd.strip()}`", "",
+            table(rows, ref)]
     if args.scaling:
         srows = []
         for n, h in [(3, 20), (6, 20), (12, 20), (3, 10), (3, 40)]:

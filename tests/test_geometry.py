@@ -377,9 +377,8 @@ def test_world_pairs_vs_reference(team3: Team) -> None:
         world = World(team3, mixed_geometry(3), obs)
         q = random_q(rng, 3)
         c = world.clearances(q)
-        kin = world._kinematics(q)
-        bodies = world._body_shapes(kin)
-        oshapes = world._obstacle_shapes(0.0)
+        bodies = world.body_prisms(q)
+        oshapes = world.obstacle_prisms(0.0)
         assert len(c) == len(bodies) * len(obs) + 3
         for k in range(len(c)):
             if c.is_robot_pair[k]:
@@ -415,7 +414,7 @@ def test_body_kinematics_match_team(team3: Team) -> None:
         np.testing.assert_allclose([k[0] for k in kin], team3.platforms(q), atol=1e-12)
         np.testing.assert_allclose([k[1] for k in kin], team3.elbows(q), atol=1e-12)
         np.testing.assert_allclose([k[2] for k in kin], team3.ee_positions(q), atol=1e-12)
-        shapes = world._body_shapes(kin)
+        shapes = world.body_prisms(q)
         assert shapes[-1][0][0] == pytest.approx(tuple(team3.object_center(q)), abs=1e-12)
 
 
@@ -470,6 +469,105 @@ def test_cutoff_moving_obstacles_other_team_sizes() -> None:
             want = {_pair_key(full, k) for k in range(len(full)) if full.distance[k] < 0.5}
             assert {_pair_key(cut, k) for k in range(len(cut))} == want
             assert len(full) == len(world.bodies) * len(obs) + n * (n - 1) // 2
+
+
+def test_broadphase_fcl_and_bounds_agree() -> None:
+    """The FCL AABB trees and the numpy bounds report the same pairs, bit for bit (static and
+    moving obstacles), and min_clearance / in_collision agree with the full query."""
+    rng = np.random.default_rng(13)
+    team = Team(link_lengths=rng.uniform(0.5, 1.2, (3, 2)))
+    obs = random_obstacles(rng, 25, spread=5.0) + [
+        CylinderObstacle(tuple(rng.uniform(-5, 5, 2)), 0.4, 1.0, velocity=(0.3, -0.2)),
+        BoxObstacle(tuple(rng.uniform(-5, 5, 2)), (0.6, 0.9), 0.4, 1.5, velocity=(-0.5, 0.1)),
+    ]
+    worlds = [World(team, mixed_geometry(3), obs, broadphase=bp) for bp in ("bounds", "fcl")]
+    for _ in range(40):
+        q = random_q(rng, 3, spread=3.5)
+        t = float(rng.uniform(0.0, 6.0))
+        for cutoff in (0.0, 0.4, 1.2):
+            a, b = (w.clearances(q, t, cutoff=cutoff, gradients=True) for w in worlds)
+            np.testing.assert_array_equal(a.distance, b.distance)
+            np.testing.assert_array_equal(a.other, b.other)
+            np.testing.assert_array_equal(a.grad_q, b.grad_q)
+        full = worlds[0].clearances(q, t)
+        for w in worlds:
+            assert w.min_clearance(q, t) == full.min
+            assert w.in_collision(q, t) == (full.min < 0)
+    with pytest.raises(GeometryError, match="broadphase"):
+        World(team, mixed_geometry(3), obs, broadphase="octree")  # type: ignore[arg-type]
+
+
+def test_min_clearance_z_and_empty_grad_z(team3: Team) -> None:
+    rng = np.random.default_rng(14)
+    world = World(team3, mixed_geometry(3), random_obstacles(rng, 8))
+    model, z = ReducedModel.from_q(team3, random_q(rng, 3))
+    assert world.min_clearance_z(z, model) == world.clearances_z(z, model).min
+    far = world.clearances_z(z, model, cutoff=-10.0, gradients=True)
+    assert len(far) == 0 and far.grad_z is not None and far.grad_z.shape == (0, 2 + 3 * 3)
+
+
+def _sampled_sweep(world: World, q, disp, times, t0: float, steps: int = 400) -> np.ndarray:
+    """Minimum over densely sampled poses of the polyline (body-obstacle rows only, (B, O))."""
+    n_b, n_o = len(world.bodies), len(world.obstacles)
+    best = np.full((n_b, n_o), np.inf)
+    for m in range(len(disp) - 1):
+        for s in np.linspace(0.0, 1.0, steps):
+            d = (1 - s) * disp[m] + s * disp[m + 1]
+            tk = t0 + (1 - s) * times[m] + s * times[m + 1]
+            qt = np.asarray(q, dtype=float).reshape(-1, 5).copy()
+            qt[:, :2] += d
+            c = world.clearances(qt.reshape(-1), tk)
+            rows = ~c.is_robot_pair
+            b = [world.bodies.index((str(k), int(i))) for k, i in zip(c.kind[rows], c.robot[rows])]
+            np.minimum.at(best, (np.array(b), c.other[rows]), c.distance[rows])
+    return best
+
+
+def test_swept_clearances_vs_sampling(team3: Team) -> None:
+    """The swept clearance is a lower bound of every sampled pose, and tight: within the sampling
+    resolution of the sampled minimum (exact where the body stays clear)."""
+    rng = np.random.default_rng(15)
+    for trial in range(4):
+        obs = random_obstacles(rng, 4, spread=3.0)
+        if trial % 2:
+            obs.append(CylinderObstacle((2.0, -1.0), 0.4, 1.0, velocity=(-0.4, 0.3)))
+        world = World(team3, mixed_geometry(3), obs)
+        q = random_q(rng, 3, spread=1.0)
+        disp = np.array([[0.0, 0.0], [1.5, 0.4], [2.5, -0.6]])
+        times = np.array([0.0, 2.0, 3.5])
+        mask = np.arange(len(world.bodies)) % 3 != 1
+        sw = world.swept_clearances(q, disp, times, t0=0.5, bodies=mask)
+        assert sw.shape == (len(world.bodies), len(obs))
+        assert np.all(np.isinf(sw[~mask]))
+        ref = _sampled_sweep(world, q, disp, times, 0.5)
+        step = 1.5 / 400  # [m] largest relative motion between samples (speeds here < 1 m/s)
+        assert np.all(sw[mask] <= ref[mask] + 1e-9)
+        clear = ref[mask] > 0
+        np.testing.assert_allclose(sw[mask][clear], ref[mask][clear], atol=step)
+
+
+def test_swept_clearances_single_pose_and_errors(team3: Team) -> None:
+    rng = np.random.default_rng(16)
+    obs = random_obstacles(rng, 5)
+    world = World(team3, mixed_geometry(3), obs)
+    q = random_q(rng, 3)
+    c = world.clearances(q)
+    sw = world.swept_clearances(q, [[0.0, 0.0]])
+    rows = ~c.is_robot_pair
+    b = [world.bodies.index((str(k), int(i))) for k, i in zip(c.kind[rows], c.robot[rows])]
+    np.testing.assert_allclose(sw[b, c.other[rows]], c.distance[rows], atol=1e-12)
+    # a static world needs no times; the straight sweep is never above either end pose
+    sw2 = world.swept_clearances(q, [[0.0, 0.0], [1.0, 0.5]])
+    assert np.all(sw2 <= sw + 1e-12)
+    moving = World(team3, mixed_geometry(3), [CylinderObstacle((3, 0), 0.3, 1.0, (0.1, 0))])
+    with pytest.raises(GeometryError, match="times"):
+        moving.swept_clearances(q, [[0.0, 0.0], [1.0, 0.0]])
+    with pytest.raises(GeometryError, match="displacements"):
+        world.swept_clearances(q, [1.0, 0.0])
+    with pytest.raises(GeometryError, match="times"):
+        world.swept_clearances(q, [[0.0, 0.0], [1.0, 0.0]], times=[0.0])
+    with pytest.raises(GeometryError, match="mask"):
+        world.swept_clearances(q, [[0.0, 0.0], [1.0, 0.0]], bodies=[True])
 
 
 def _fd_check(f, x: np.ndarray, grad: np.ndarray, d0: np.ndarray) -> int:

@@ -246,13 +246,17 @@ def test_clearance_rows_match_finite_differences(case: str) -> None:
     assert rows.active.any()
     h = 1e-6
     checked = 0
+    kp = cm.k_pairs
     for k in range(zz.shape[0] - 1):
-        for j in np.flatnonzero(rows.active[k]):
-            label = rows.labels[k][list(np.flatnonzero(rows.active[k])).index(j)]
-            th = rows.theta[j]
-            zp = th * zz[k] + (1 - th) * zz[k + 1]
+        act = list(np.flatnonzero(rows.active[k]))
+        for j in act:
+            label = rows.labels[k][act.index(j)]
+            if rows.theta[j] > 0:
+                continue  # midpoint rows: checked below
+            zp = zz[k + 1]
             d0 = _distance(world, model, zp, label)
             assert d0 == pytest.approx(rows.distance[k, j], abs=1e-12)
+            assert rows.offset[k, j] + rows.grad[k, j] @ zp == pytest.approx(d0, abs=1e-12)
             fd = np.array([
                 (_distance(world, model, zp + h * e, label)
                  - _distance(world, model, zp - h * e, label)) / (2 * h)
@@ -261,6 +265,44 @@ def test_clearance_rows_match_finite_differences(case: str) -> None:
             assert np.max(np.abs(fd - rows.grad[k, j])) < 1e-5, label
             checked += 1
     assert checked >= 6
+    # each midpoint row is the affine row of an adjacent stage point, imposed half-way
+    mids = 0
+    for k in range(zz.shape[0] - 1):
+        stage_rows = [(rows.offset[kk, j], rows.grad[kk, j]) for kk in (k - 1, k) if kk >= 0
+                      for j in range(kp) if rows.active[kk, j]]
+        for j in range(kp, 2 * kp):
+            if rows.active[k, j]:
+                assert any(c == rows.offset[k, j] and np.array_equal(g, rows.grad[k, j])
+                           for c, g in stage_rows)
+                zm = 0.5 * (zz[k] + zz[k + 1])
+                assert rows.distance[k, j] == pytest.approx(
+                    rows.offset[k, j] + rows.grad[k, j] @ zm, abs=1e-12)
+                mids += 1
+    assert mids >= 6
+
+
+def test_midpoint_half_spaces_keep_a_passing_disc_clear() -> None:
+    """A platform passing a cylinder: the true clearance half-way between two stage points is
+    never below the midpoint row's value by more than the motion's second-order term."""
+    team = Team([(1.0, 0.8)] * 3)
+    model, z0 = ReducedModel.from_q(team, Q0)
+    world = World(team, TeamGeometry.uniform(3), [CylinderObstacle((1.0, 0.9), 0.25, 0.2)])
+    cm = ClearanceModel(world, model, k_pairs=4, cutoff=2.0, midpoints=True)
+    u = np.zeros((12, model.n_u))
+    u[:, 0] = 1.0
+    pr = MpcProblem(model, MpcSettings(horizon=12), horizon=12)
+    zz = pr.rollout(z0, u)
+    rows = cm.rows(zz, 0.0, pr.step)
+    mids = rows.active[:, 4:]
+    assert mids.any()
+    for k in range(12):
+        zm = 0.5 * (zz[k] + zz[k + 1])
+        true = world.clearances_z(zm, model).distance
+        for j in np.flatnonzero(rows.active[k, 4:]):
+            lab = rows.labels[k][list(np.flatnonzero(rows.active[k])).index(4 + j)]
+            d = _distance(world, model, zm, lab.removesuffix("@mid"))
+            assert d >= rows.distance[k, 4 + j] - 1e-4, lab
+        assert true.size
 
 
 def _distance(world: World, model: ReducedModel, z: np.ndarray, label: str) -> float:
@@ -286,8 +328,8 @@ def test_far_stages_skip_the_world_and_low_pairs_under_the_arm_are_dropped() -> 
     assert labels and all(lab.startswith("platform") and "platform" in lab[9:] for lab in labels)
     res = far.clearances_z(z0, model)
     world_pairs = np.sort(res.distance[res.is_robot_pair])
-    assert np.allclose(np.sort(rows.distance[0][rows.active[0]]), world_pairs[world_pairs < 0.75],
-                       atol=1e-12)
+    stage = rows.distance[0, : cm.k_pairs][rows.active[0, : cm.k_pairs]]
+    assert np.allclose(np.sort(stage), world_pairs[world_pairs < 0.75], atol=1e-12)
 
 
 def test_qp_linearised_clearance_is_first_order(bench) -> None:

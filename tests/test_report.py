@@ -12,6 +12,7 @@ from npd_mpc.batch import BatchConfig, run_batch
 from npd_mpc.cli import main
 from npd_mpc.report import (
     FIGURES,
+    feasibility_by_family,
     feasibility_confusion,
     load_runs,
     mpc_where_infeasible,
@@ -55,6 +56,10 @@ def test_confusion_table_counts_the_verdicts(batch_dir: Path) -> None:
     assert conf.loc["test: feasible", "avoided"] == int((fea.success == 1).sum())
     assert conf.loc["test: infeasible", "not avoided"] == int(
         ((rec.feasible == 0) & (rec.success == 0)).sum())
+    fam = feasibility_by_family(df)
+    assert fam.scenarios.sum() == len(rec) and set(fam.family) == set(rec.family)
+    assert fam.feasible_avoided.sum() == conf.loc["test: feasible", "avoided"]
+    assert fam.infeasible_not_avoided.sum() == conf.loc["test: infeasible", "not avoided"]
     m = mpc_where_infeasible(df).iloc[0]
     infeasible = set(rec[rec.feasible == 0].scenario_id)
     osqp = df[(df.strategy == "mpc-osqp") & df.scenario_id.isin(infeasible)]

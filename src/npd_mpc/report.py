@@ -153,6 +153,25 @@ def feasibility_confusion(df: pd.DataFrame) -> pd.DataFrame | None:
     return table.loc[["test: feasible", "test: infeasible"], ["avoided", "not avoided"]]
 
 
+def feasibility_by_family(df: pd.DataFrame) -> pd.DataFrame | None:
+    """The confusion counts per family, plus how many reconfiguration runs found no admissible
+    target at all (the strategy refused to start: ``sim_status`` infeasible)."""
+    rec = df[(df["strategy"] == "reconfiguration") & df["feasible"].notna()]
+    if rec.empty:
+        return None
+    rows = []
+    for fam, g in rec.groupby("family"):
+        ok = g["success"] == 1
+        fea = g["feasible"] == 1
+        rows.append({"family": fam, "scenarios": len(g),
+                     "feasible_avoided": int((fea & ok).sum()),
+                     "feasible_not_avoided": int((fea & ~ok).sum()),
+                     "infeasible_avoided": int((~fea & ok).sum()),
+                     "infeasible_not_avoided": int((~fea & ~ok).sum()),
+                     "no_admissible_target": int((g["sim_status"] == "infeasible").sum())})
+    return pd.DataFrame(rows)
+
+
 def mpc_where_infeasible(df: pd.DataFrame) -> pd.DataFrame | None:
     """Per MPC strategy: scenarios the feasibility test calls infeasible, and the MPC's success
     rate on them (and on the feasible ones)."""
@@ -246,6 +265,11 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
                 f"{_pct(cons)} were avoided all the same. Of those it calls feasible, "
                 f"{_pct(unsound)} were not avoided (the test is meant to be sufficient: this "
                 "should be 0 where its assumptions hold).", ""]
+        fam = feasibility_by_family(df)
+        if fam is not None:
+            out += ["Per family (no_admissible_target: the reconfiguration strategy found no "
+                    "target Y_i^d clearing the obstacles and did not start):", "",
+                    markdown_table(fam), ""]
         mpc = mpc_where_infeasible(df)
         if mpc is not None:
             out += ["MPC success where the test says infeasible (and where it says feasible):",

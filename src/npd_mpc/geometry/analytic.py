@@ -25,6 +25,7 @@ Point2 = tuple[float, float]
 Core = Sequence[Point2]
 
 _TIE = 1e-12  # [m] two support values closer than this are one feature (parallel edges)
+_FACING = 1e-9  # [m] a vertex this far inside an edge's line is not nearest to that edge
 
 
 def _seg_point(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> tuple:
@@ -53,25 +54,44 @@ def _edges(core: Core) -> list[tuple[float, float, float, float]]:
 def _closest_disjoint(a: Core, b: Core) -> tuple[float, float, float, float, float]:
     """Distance and witness points (ax, ay, bx, by) of two disjoint convex cores.
 
-    Brute force over vertex-edge pairs (both ways), with the point-segment projection inlined."""
+    Brute force over vertex-edge pairs (both ways: a's vertices vs b's edges, then b's vertices
+    vs a's edges), with the point-segment projection inlined (edges in the order of
+    :func:`_edges`, so ties resolve the same way), minus pairs that cannot be nearest:
+
+    - a polygon edge whose line has the vertex more than ``_FACING`` on its inner side: the point
+      of a convex polygon nearest to an outside point lies on an edge facing it (at a vertex, on
+      one of the two adjacent edges, which then supplies the same point);
+    - in the second pass, a vertex of polygon b none of whose two edges faces a vertex of a (then
+      all of a is inside both edges' lines, and that vertex is nearest to no point of a).
+
+    The margin keeps touching vertices, whose side is decided by rounding, on every edge they
+    might touch."""
     best = math.inf
     wa = wb = (0.0, 0.0)
-    for p, q, flip in ((a, b, False), (b, a, True)):
-        edges = _edges(q)
-        if not edges:
-            if flip:
-                continue  # point-point already covered by the first pass
-            for px, py in p:
-                for qx, qy in q:
-                    d2 = (px - qx) ** 2 + (py - qy) ** 2
-                    if d2 < best:
-                        best, wa, wb = d2, (px, py), (qx, qy)
-            continue
-        for sx, sy, tx, ty in edges:
+    kb = len(b)
+    facing: list[bool] | None = None
+    if kb == 1:  # a's vertices vs the point b
+        qx, qy = b[0]
+        for px, py in a:
+            d2 = (px - qx) ** 2 + (py - qy) ** 2
+            if d2 < best:
+                best, wa, wb = d2, (px, py), (qx, qy)
+    else:
+        polygon = kb > 2
+        if polygon:
+            facing = [False] * kb
+        for i in range(kb if polygon else 1):
+            sx, sy = b[i]
+            tx, ty = b[i + 1] if i + 1 < kb else b[0]
             ex, ey = tx - sx, ty - sy
             ee = ex * ex + ey * ey
             inv = 1.0 / ee if ee > 0.0 else 0.0
-            for px, py in p:
+            margin = _FACING * math.sqrt(ee) if polygon else math.inf
+            for px, py in a:
+                if ex * (py - sy) - ey * (px - sx) > margin:
+                    continue  # > _FACING inside this edge's line (CCW): it does not face p
+                if facing is not None:
+                    facing[i] = True
                 u = ((px - sx) * ex + (py - sy) * ey) * inv
                 if u <= 0.0:
                     cx, cy = sx, sy
@@ -81,32 +101,59 @@ def _closest_disjoint(a: Core, b: Core) -> tuple[float, float, float, float, flo
                     cx, cy = sx + u * ex, sy + u * ey
                 d2 = (px - cx) ** 2 + (py - cy) ** 2
                 if d2 < best:
-                    best = d2
-                    if flip:
-                        wa, wb = (cx, cy), (px, py)
-                    else:
-                        wa, wb = (px, py), (cx, cy)
+                    best, wa, wb = d2, (px, py), (cx, cy)
+    ka = len(a)
+    if ka > 1:  # b's vertices vs a's edges (a point a was covered by the first pass)
+        verts = b if facing is None else [v for j, v in enumerate(b) if facing[j - 1] or facing[j]]
+        polygon = ka > 2
+        for i in range(ka if polygon else 1):
+            sx, sy = a[i]
+            tx, ty = a[i + 1] if i + 1 < ka else a[0]
+            ex, ey = tx - sx, ty - sy
+            ee = ex * ex + ey * ey
+            inv = 1.0 / ee if ee > 0.0 else 0.0
+            margin = _FACING * math.sqrt(ee) if polygon else math.inf
+            for px, py in verts:
+                if ex * (py - sy) - ey * (px - sx) > margin:
+                    continue
+                u = ((px - sx) * ex + (py - sy) * ey) * inv
+                if u <= 0.0:
+                    cx, cy = sx, sy
+                elif u >= 1.0:
+                    cx, cy = tx, ty
+                else:
+                    cx, cy = sx + u * ex, sy + u * ey
+                d2 = (px - cx) ** 2 + (py - cy) ** 2
+                if d2 < best:
+                    best, wa, wb = d2, (cx, cy), (px, py)
     return math.sqrt(best), wa[0], wa[1], wb[0], wb[1]
 
 
-def _point_polygon(p: Point2, poly: Core, sign: float) -> tuple:
-    """Point p vs CCW polygon: (d, px, py, wx, wy, nx, ny), n from polygon to point times sign."""
+def _point_polygon(p: Point2, poly: Core, sign: float, disjoint: bool = False) -> tuple:
+    """Point p vs CCW polygon: (d, px, py, wx, wy, nx, ny), n from polygon to point times sign.
+
+    ``disjoint=True`` promises that p is outside (skips the inside test)."""
     px, py = p
     k = len(poly)
-    inside = True
-    best_pen, best_e = math.inf, 0
-    for i in range(k):
-        x0, y0 = poly[i]
-        x1, y1 = poly[(i + 1) % k]
-        ex, ey = x1 - x0, y1 - y0
-        # signed distance of p beyond the edge's line (positive = outside)
-        h = (ey * (px - x0) - ex * (py - y0)) / math.hypot(ex, ey)
-        if h > 0.0:
-            inside = False
-            break
-        if -h < best_pen:
-            best_pen, best_e = -h, i
+    inside = not disjoint
     if inside:
+        # p is outside iff it is strictly beyond some edge's line (the sign of the unnormalised
+        # distance h * |e| is the sign of h)
+        for i in range(k):
+            x0, y0 = poly[i]
+            x1, y1 = poly[(i + 1) % k]
+            if (y1 - y0) * (px - x0) - (x1 - x0) * (py - y0) > 0.0:
+                inside = False
+                break
+    if inside:
+        best_pen, best_e = math.inf, 0
+        for i in range(k):
+            x0, y0 = poly[i]
+            x1, y1 = poly[(i + 1) % k]
+            ex, ey = x1 - x0, y1 - y0
+            h = (ey * (px - x0) - ex * (py - y0)) / math.hypot(ex, ey)  # <= 0: inside
+            if -h < best_pen:
+                best_pen, best_e = -h, i
         x0, y0 = poly[best_e]
         x1, y1 = poly[(best_e + 1) % k]
         ex, ey = x1 - x0, y1 - y0
@@ -116,10 +163,18 @@ def _point_polygon(p: Point2, poly: Core, sign: float) -> tuple:
         # the point leaves through the nearest edge: moving it along +u increases d
         return -best_pen, px, py, wx, wy, sign * ux, sign * uy
     d2, wx, wy, near = math.inf, px, py, 0
-    for i in range(k):
-        x0, y0 = poly[i]
-        x1, y1 = poly[(i + 1) % k]
-        e2, cx, cy = _seg_point(px, py, x0, y0, x1, y1)
+    for i in range(k):  # closest point of the boundary (_seg_point inlined)
+        ax, ay = poly[i]
+        bx, by = poly[i + 1] if i + 1 < k else poly[0]
+        ex, ey = bx - ax, by - ay
+        ee = ex * ex + ey * ey
+        t = ((px - ax) * ex + (py - ay) * ey) / ee if ee > 0.0 else 0.0
+        if t < 0.0:
+            t = 0.0
+        elif t > 1.0:
+            t = 1.0
+        cx, cy = ax + t * ex, ay + t * ey
+        e2 = (px - cx) ** 2 + (py - cy) ** 2
         if e2 < d2:
             d2, wx, wy, near = e2, cx, cy, i
     d = math.sqrt(d2)
@@ -151,9 +206,9 @@ def core_distance(
             return d, ax, ay, bx, by, (ax - bx) / d, (ay - by) / d
         return d, ax, ay, bx, by, 1.0, 0.0
     if ka == 1 and kb >= 3:
-        return _point_polygon(a[0], b, 1.0)
+        return _point_polygon(a[0], b, 1.0, disjoint)
     if kb == 1 and ka >= 3:
-        d, bx, by, ax, ay, nx, ny = _point_polygon(b[0], a, -1.0)
+        d, bx, by, ax, ay, nx, ny = _point_polygon(b[0], a, -1.0, disjoint)
         return d, ax, ay, bx, by, nx, ny
     if disjoint:
         d, ax, ay, bx, by = _closest_disjoint(a, b)
@@ -294,7 +349,12 @@ def prism_distance(
     (penetration) -> ``max(d2, g)`` (the cheaper escape, horizontal or vertical). Then subtract the
     balls' radii ``sa + sb``.
     """
-    d2, ax, ay, bx, by, nx, ny = footprint_distance(a, ra, b, rb, disjoint)
+    d2, ax, ay, bx, by, nx, ny = core_distance(a, b, disjoint)  # footprint_distance, inlined
+    d2 = d2 - ra - rb
+    if ra:
+        ax, ay = ax - ra * nx, ay - ra * ny
+    if rb:
+        bx, by = bx + rb * nx, by + rb * ny
     up = (a0 + a1) >= (b0 + b1)  # a is (mostly) above b
     g = a0 - b1 if up else b0 - a1
     if g <= 0.0 and d2 >= g:  # horizontal: overlap in height; witnesses mid-overlap

@@ -160,6 +160,8 @@ class PairBounds:
         self._limit: float | None = None
         self._threshold = self._rsum_balls
         # flat Python lists for the per-pair refinement
+        self._n_o = n_o
+        self._rad_o = rad_o.ravel().tolist()
         self._rsum = rsum.ravel().tolist()
         self._gap = gap.ravel().tolist()
         self._balls = balls.ravel().tolist()
@@ -197,6 +199,25 @@ class PairBounds:
         :func:`lower_bound` [m] and whether the cores are certainly disjoint (the ``disjoint``
         promise of :func:`~.analytic.prism_distance`)."""
         dxy = dist - self._rsum[k]
+        g = self._gap[k]
+        if g > 0.0:
+            lb = math.hypot(dxy, g) if dxy > 0.0 else g
+        else:
+            lb = dxy if dxy > g else g
+        return lb - self._balls[k], dxy + self._discs[k] > 1e-9
+
+    def refine_segment(
+        self, k: int, centre: complex, ax: float, ay: float, bx: float, by: float
+    ) -> tuple[float, bool]:
+        """:meth:`refine` for a body whose footprint is the segment a-b (a capsule link; core
+        radius 0): the same bound with the distance of the obstacle's circle ``centre`` to the
+        segment in place of the circle gap (never weaker, much tighter for long links)."""
+        cx, cy = centre.real, centre.imag
+        ex, ey = bx - ax, by - ay
+        ee = ex * ex + ey * ey
+        u = ((cx - ax) * ex + (cy - ay) * ey) / ee if ee > 0.0 else 0.0
+        u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
+        dxy = math.hypot(cx - ax - u * ex, cy - ay - u * ey) - self._rad_o[k % self._n_o]
         g = self._gap[k]
         if g > 0.0:
             lb = math.hypot(dxy, g) if dxy > 0.0 else g

@@ -149,6 +149,15 @@ class World:
             np.array([o.velocity for o in obs], dtype=float).reshape(len(obs), 2),
         )
         self._radius = self.bounds.radius_body.tolist()
+        self._n_obs = len(obs)
+        self._kind_of = np.array([kind for kind, _ in self.bodies], dtype="<U8")
+        # capsule links (footprint = a segment): (robot, 0 | 1) for the tighter segment bound
+        self._segment: list[tuple[int, int] | None] = [
+            (i, ("link1", "link2").index(kind))
+            if kind in ("link1", "link2") and geometry.robots[i].link_shape == "capsule"
+            else None
+            for kind, i in self.bodies
+        ]
         #: The FCL broad phase (body objects and inflated obstacle proxies).
         self.broadphase = FclBroadPhase(geometry, list(zip(self._l1, self._l2)))
         self._use_fcl = broadphase == "fcl" or (
@@ -321,12 +330,27 @@ class World:
             flat, dists = keep.tolist(), dist.ravel()[keep].tolist()
         out, apart = [], []
         lim = limit + _SLACK
+        oc = pb.centres(t)
         for k, dk in zip(flat, dists):
-            lb, hint = pb.refine(k, dk)
+            lb, hint = self._refine(k, dk, kin, oc)
             if lb < lim:
                 out.append(k)
                 apart.append(hint)
         return out, apart
+
+    def _refine(
+        self, k: int, dist: float, kin: list[tuple], oc: NDArray[np.complex128]
+    ) -> tuple[float, bool]:
+        """Per-pair lower bound and disjointness promise of flat pair ``k`` (centre distance
+        ``dist``; ``oc`` the obstacle centres): :meth:`PairBounds.refine`, or its segment form for
+        capsule links."""
+        b, o = divmod(k, self._n_obs)
+        seg = self._segment[b]
+        if seg is None:
+            return self.bounds.refine(k, dist)
+        ends = kin[seg[0]]
+        (ax, ay), (bx, by) = ends[seg[1]], ends[seg[1] + 1]
+        return self.bounds.refine_segment(k, complex(oc[o]), ax, ay, bx, by)
 
     def _platform_bound(self, kin: list[tuple], u: int, v: int, bu: int, bv: int) -> float:
         """Lower bound of a platform pair's distance (both on the floor: footprints only)."""
@@ -382,18 +406,18 @@ class World:
 
     def _assemble(self, rows: list[tuple], kin: list[tuple], gradients: bool) -> Clearances:
         p = len(rows)
-        if p:
-            pts = np.array([r[5] + r[6] + r[7] for r in rows], dtype=float)
-            ids = np.array([(r[2], r[3], r[4]) for r in rows], dtype=int)
+        if p:  # one array per dtype, the fields are column views
+            num = np.array([(r[0], *r[5], *r[6], *r[7]) for r in rows], dtype=float)
+            ids = np.array([(r[2], r[3], r[4], r[8]) for r in rows], dtype=int)
             res = Clearances(
-                distance=np.array([r[0] for r in rows], dtype=float),
-                kind=np.array([r[1] for r in rows], dtype="<U8"),
+                distance=num[:, 0],
+                kind=self._kind_of[ids[:, 3]],
                 robot=ids[:, 0],
                 other=ids[:, 1],
-                is_robot_pair=ids[:, 2].astype(bool),
-                p_body=pts[:, 0:3],
-                p_other=pts[:, 3:6],
-                normal=pts[:, 6:9],
+                is_robot_pair=ids[:, 2] != 0,
+                p_body=num[:, 1:4],
+                p_other=num[:, 4:7],
+                normal=num[:, 7:10],
             )
         else:
             res = Clearances(
@@ -455,7 +479,8 @@ class World:
             dist = dist.ravel()
             k = int(lbc.argmin())
             b, o = divmod(k, n_o)
-            hint = pb.refine(k, float(dist[k]))[1]
+            oc = pb.centres(t)
+            hint = self._refine(k, float(dist[k]), kin, oc)[1]
             best = prism_distance(
                 *self._body_prism(b, kin), *self._obstacle_prism(o, t), disjoint=hint
             )[0]
@@ -466,7 +491,7 @@ class World:
             for k, coarse, dk in zip(cand.tolist(), lbc[cand].tolist(), dist[cand].tolist()):
                 if coarse >= best:
                     break
-                lb, hint = pb.refine(k, dk)
+                lb, hint = self._refine(k, dk, kin, oc)
                 if lb >= best:
                     continue
                 b, o = divmod(k, n_o)

@@ -115,7 +115,7 @@ class MpcSettings(BaseModel):
         description="Largest change of any entry of z [m or rad] for which rows are reused.",
     )
     sample_backoff: float = Field(
-        default=1e-3,
+        default=0.0,
         ge=0.0,
         description="Tightening of every clearance row for the corner cutting between the "
         "constrained points (stage points and midpoints) [m].",

@@ -2,8 +2,8 @@
 
 The swept clearance of a body is its exact signed distance to an obstacle over a straight
 translation: the set a convex rounded prism sweeps along a segment is again a rounded prism whose
-core is the convex hull of the core and its translate, so one exact prism distance
-(:func:`npd_mpc.geometry.analytic.prism_distance`) gives the minimum over the whole motion.
+core is the convex hull of the core and its translate, so one exact prism distance gives the
+minimum over the whole motion (:meth:`npd_mpc.geometry.World.swept_clearances`).
 """
 
 from __future__ import annotations
@@ -16,7 +16,6 @@ from numpy.typing import ArrayLike
 
 from ..errors import ConfigurationError
 from ..geometry import World
-from ..geometry.analytic import prism_distance
 from ..team import DOF_PER_ROBOT, FloatArray, Team
 
 
@@ -124,29 +123,6 @@ def set_arm(team: Team, q: FloatArray, i: int, alpha: float, theta: float) -> Fl
     return qq
 
 
-def _hull(points: list[tuple[float, float]]) -> list[tuple[float, float]]:
-    """Counter-clockwise convex hull (Andrew's monotone chain); collinear -> a segment."""
-    pts = sorted(set(points))
-    if len(pts) <= 2:
-        return pts
-
-    def cross(o: tuple, a: tuple, b: tuple) -> float:
-        return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
-
-    lower: list = []
-    for p in pts:
-        while len(lower) >= 2 and cross(lower[-2], lower[-1], p) <= 1e-15:
-            lower.pop()
-        lower.append(p)
-    upper: list = []
-    for p in reversed(pts):
-        while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 1e-15:
-            upper.pop()
-        upper.append(p)
-    hull = lower[:-1] + upper[:-1]
-    return hull if len(hull) >= 2 else pts[:1]
-
-
 def swept_clearances(
     world: World, q: ArrayLike, velocity: ArrayLike, duration: float, t0: float = 0.0,
     bodies: ArrayLike | None = None,
@@ -168,30 +144,9 @@ def swept_path_clearances(
 ) -> FloatArray:
     """Like :func:`swept_clearances` for a polyline translation: the formation at ``q`` is at
     ``q + displacements[k]`` (K, 2) [m] at time ``t0 + times[k]`` [s], moving straight between
-    samples. Exact for the polyline; (B, O), rows outside the mask ``bodies`` left inf."""
-    qq = np.asarray(q, dtype=float)
-    disp = np.asarray(displacements, dtype=float)
-    ts = np.asarray(times, dtype=float)
-    kin = world._kinematics(qq)  # noqa: SLF001 - same package, exact body cores
-    shapes = world._body_shapes(kin)  # noqa: SLF001
-    obstacles = world._obstacle_shapes(float(t0))  # noqa: SLF001
-    mask = np.ones(len(shapes), dtype=bool) if bodies is None else np.asarray(bodies, dtype=bool)
-    out = np.full((len(shapes), len(obstacles)), np.inf)
-    for k, (core_b, rb, b0, b1, sb) in enumerate(obstacles):
-        ov = np.asarray(world.obstacles[k].velocity, dtype=float)
-        rel = disp - np.outer(ts, ov)  # body displacement relative to the obstacle
-        for b, (core, ra, a0, a1, sa) in enumerate(shapes):
-            if not mask[b]:
-                continue
-            best = math.inf
-            for m in range(len(rel) - 1):
-                (x0, y0), (x1, y1) = rel[m], rel[m + 1]
-                pts = [(p[0] + x0, p[1] + y0) for p in core] + [(p[0] + x1, p[1] + y1)
-                                                                 for p in core]
-                d = prism_distance(_hull(pts), ra, a0, a1, sa, core_b, rb, b0, b1, sb)[0]
-                best = min(best, d)
-            out[b, k] = best
-    return out
+    samples. Exact for the polyline; (B, O), rows outside the mask ``bodies`` left inf
+    (:meth:`World.swept_clearances <npd_mpc.geometry.World.swept_clearances>`)."""
+    return world.swept_clearances(q, displacements, times, t0, bodies)
 
 
 def body_robot(world: World) -> FloatArray:
