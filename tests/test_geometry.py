@@ -358,6 +358,31 @@ def test_prism_distance_symmetric(seed: int, kinds: tuple) -> None:
     assert d == pytest.approx(reference_prism(p1, p2), abs=DIST_TOL)
 
 
+def test_core_distance_touching_and_near_touching() -> None:
+    """Cores translated to touch (and 1e-7 m apart / into each other) along random directions:
+    the exact distance, with and without the ``disjoint`` promise where it holds, vs shapely.
+    Touching vertices sit on an edge's line up to rounding, the hard case for edge pruning."""
+    rng = np.random.default_rng(17)
+    for _ in range(300):
+        ka = int(rng.integers(2, 4))
+        a = random_polygon(rng, (0.0, 0.0), 1.0) if ka == 3 else [
+            tuple(rng.uniform(-1, 1, 2)), tuple(rng.uniform(-1, 1, 2))
+        ]
+        b = random_polygon(rng, (3.0, 0.0), 1.0)
+        d, ax, ay, bx, by, nx, ny = core_distance(a, b)
+        assert d > 0
+        for gap in (0.0, 1e-7, -1e-7):
+            s = d - gap  # move a along -n (towards b) by s: distance becomes gap
+            moved = [(x - s * nx, y - s * ny) for x, y in a]
+            got = core_distance(moved, b)[0]
+            assert got == pytest.approx(shapely_core_sd(moved, b), abs=DIST_TOL)
+            if gap >= 0:  # along the witness normal the separation shrinks by exactly s
+                assert got == pytest.approx(gap, abs=DIST_TOL)
+            if gap > 0:
+                assert core_distance(moved, b, disjoint=True)[0] == pytest.approx(gap, abs=DIST_TOL)
+                assert core_distance(b, moved, disjoint=True)[0] == pytest.approx(gap, abs=DIST_TOL)
+
+
 def test_core_distance_touching_has_normal() -> None:
     d, *_, nx, ny = core_distance(
         [(0.0, 0.0), (1.0, 0.0), (1.0, 1.0), (0.0, 1.0)],
@@ -495,6 +520,21 @@ def test_broadphase_fcl_and_bounds_agree() -> None:
             assert w.in_collision(q, t) == (full.min < 0)
     with pytest.raises(GeometryError, match="broadphase"):
         World(team, mixed_geometry(3), obs, broadphase="octree")  # type: ignore[arg-type]
+
+
+def test_min_clearance_split(team3: Team) -> None:
+    """Per group (body-obstacle, platform pairs) the minimum of the full query, exactly."""
+    rng = np.random.default_rng(18)
+    for geo in (mixed_geometry(3), TeamGeometry.uniform(3)):
+        world = World(team3, geo, random_obstacles(rng, 12, spread=4.0))
+        for _ in range(30):
+            q = random_q(rng, 3, spread=3.0)
+            c = world.clearances(q)
+            want = (c.distance[~c.is_robot_pair].min(), c.distance[c.is_robot_pair].min())
+            assert world.min_clearance_split(q) == want
+            assert world.min_clearance(q) == min(want)
+    lone = World(team3, TeamGeometry.uniform(3), [], platform_pairs=False)
+    assert lone.min_clearance_split(random_q(rng, 3)) == (math.inf, math.inf)
 
 
 def test_min_clearance_z_and_empty_grad_z(team3: Team) -> None:

@@ -143,8 +143,8 @@ def test_controller_info_and_summary_are_json() -> None:
         assert key in js
     info = res.info[-1]
     assert info["status"] in ("solved", "inaccurate")
-    assert info["solve_ms"] == pytest.approx(
-        info["t_clearance_ms"] + info["t_linearise_ms"] + info["t_solve_ms"])
+    parts = info["t_clearance_ms"] + info["t_linearise_ms"] + info["t_solve_ms"]
+    assert 0 < parts <= info["solve_ms"]  # the step time includes the solve's parts
 
 
 def test_goal_is_reached_and_run_ends() -> None:

@@ -68,9 +68,5 @@ def clearance_split(result: SimulationResult, world: Any) -> tuple[FloatArray, F
     obst = np.full(len(result.t), np.inf)
     pairs = np.full(len(result.t), np.inf)
     for k, q in enumerate(result.q):
-        c = world.clearances(q, float(result.t[k]))
-        if np.any(~c.is_robot_pair):
-            obst[k] = c.distance[~c.is_robot_pair].min()
-        if np.any(c.is_robot_pair):
-            pairs[k] = c.distance[c.is_robot_pair].min()
+        obst[k], pairs[k] = world.min_clearance_split(q, float(result.t[k]))
     return obst, pairs

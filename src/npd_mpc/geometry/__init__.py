@@ -1,11 +1,12 @@
 """World geometry and clearances (issue #3): bodies and obstacles as vertical extrusions with real
-heights, FCL broad phase, exact signed distances with witness points, normals and gradients w.r.t.
-q and the reduced state z, and the time of first contact of a rigidly translating formation.
+heights, a vectorised bounding-volume broad phase (FCL AABB trees for very large fields), exact
+signed distances with witness points, normals and gradients w.r.t. q and the reduced state z,
+swept clearances of a translating formation, and its time of first contact.
 
 Submodules: :mod:`.shapes` (validated dataclasses), :mod:`.analytic` (exact 2-D-plus-height signed
-distances, the fallback used instead of FCL's narrow phase), :mod:`.bounds` (mid-phase bounds and
-time-to-contact search), :mod:`.broadphase` (FCL AABB trees), :mod:`.clearances` (the result type),
-:mod:`.world` (:class:`World`).
+distances, used instead of FCL's narrow phase), :mod:`.bounds` (the numpy broad phase, per-pair
+bounds and time-to-contact search), :mod:`.broadphase` (FCL AABB trees), :mod:`.clearances` (the
+result type), :mod:`.world` (:class:`World`).
 """
 
 from __future__ import annotations

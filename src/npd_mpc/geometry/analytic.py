@@ -186,6 +186,26 @@ def _point_polygon(p: Point2, poly: Core, sign: float, disjoint: bool = False) -
     return d, px, py, wx, wy, sign * (y1 - y0) * inv, sign * (x0 - x1) * inv
 
 
+def _separated(a: Core, b: Core) -> bool:
+    """True if some edge normal of a or b separates the two cores (a cheap first pass of the
+    separating-axis test: unnormalised normals, stops at the first separating axis)."""
+    for p, q in ((a, b), (b, a)):
+        k = len(p)
+        if k < 2:
+            continue
+        for i in range(k):  # a 2-gon has the two opposite normals of its segment
+            p0x, p0y = p[i]
+            p1x, p1y = p[i + 1] if i + 1 < k else p[0]
+            ux, uy = p1y - p0y, p0x - p1x  # outward for a CCW polygon, unnormalised
+            hp = p0x * ux + p0y * uy
+            for qx, qy in q:
+                if qx * ux + qy * uy <= hp:
+                    break
+            else:
+                return True
+    return False
+
+
 def core_distance(
     a: Core, b: Core, disjoint: bool = False
 ) -> tuple[float, float, float, float, float, float, float]:
@@ -210,9 +230,11 @@ def core_distance(
     if kb == 1 and ka >= 3:
         d, bx, by, ax, ay, nx, ny = _point_polygon(b[0], a, -1.0, disjoint)
         return d, ax, ay, bx, by, nx, ny
-    if disjoint:
+    if disjoint or _separated(a, b):
         d, ax, ay, bx, by = _closest_disjoint(a, b)
-        return d, ax, ay, bx, by, (ax - bx) / d, (ay - by) / d
+        if disjoint or d > 1e-12:
+            return d, ax, ay, bx, by, (ax - bx) / d, (ay - by) / d
+    # (touching: the normal of the best separating axis below)
     # Separating-axis pass: h_M(m) = h_A(m) + h_B(-m) over the outward edge normals of both cores.
     best = math.inf
     best_sep = -math.inf

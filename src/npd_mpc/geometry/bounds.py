@@ -157,8 +157,7 @@ class PairBounds:
         self._rsum_balls = rsum + balls
         self._gap_balls = gap - balls
         self._apart_at = rsum - discs + 1e-9  # centre distance above which the cores are apart
-        self._limit: float | None = None
-        self._threshold = self._rsum_balls
+        self._thresholds: dict[float, np.ndarray] = {}  # per cut-off: see below()
         # flat Python lists for the per-pair refinement
         self._n_o = n_o
         self._rad_o = rad_o.ravel().tolist()
@@ -183,12 +182,15 @@ class PairBounds:
 
     def below(self, dist: np.ndarray, limit: float) -> np.ndarray:
         """Ascending flat indices ``body * O + obstacle`` of the pairs whose coarse bound is below
-        ``limit`` [m] (one comparison per pair; the thresholds are kept for the last limit)."""
-        if limit != self._limit:
+        ``limit`` [m] (one comparison per pair; the thresholds of a few limits are kept)."""
+        thr = self._thresholds.get(limit)
+        if thr is None:
+            if len(self._thresholds) >= 8:
+                self._thresholds.clear()
             lim = limit + self.SLACK
-            self._threshold = np.where(self._gap_balls < lim, self._rsum_balls + lim, -np.inf)
-            self._limit = limit
-        return (dist < self._threshold).ravel().nonzero()[0]
+            thr = np.where(self._gap_balls < lim, self._rsum_balls + lim, -np.inf)
+            self._thresholds[limit] = thr
+        return (dist < thr).ravel().nonzero()[0]
 
     def apart(self, dist: np.ndarray) -> np.ndarray:
         """(B, O) True where the two cores are certainly disjoint (bounding circles apart)."""

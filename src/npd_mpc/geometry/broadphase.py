@@ -4,6 +4,10 @@ Every robot body is an FCL object with its real shape (cylinder / box platform, 
 cylinder / box object) moved to the pose of each query; every obstacle is registered as its AABB
 inflated by the requested margin, so manager-vs-manager collision reports a superset of the
 (body, obstacle) pairs closer than the margin, and far pairs cost nothing. Lengths in metres.
+
+:class:`~npd_mpc.geometry.World` uses it only with ``broadphase="fcl"`` or for fields of at least
+``World.FCL_MIN_OBSTACLES`` obstacles: below that, moving the FCL objects alone costs more than the
+numpy bounds of :class:`~.bounds.PairBounds` for every pair.
 """
 
 from __future__ import annotations

@@ -76,15 +76,18 @@ class World:
     platform_pairs:
         Also report platform-platform pairs (robots must not hit each other).
     broadphase:
-        How :meth:`clearances` with a cut-off finds the candidate pairs: ``"bounds"`` (vectorised
-        bounding volumes, :class:`~.bounds.PairBounds`), ``"fcl"`` (python-fcl AABB trees, then the
-        same bounds on the pairs it reports) or ``"auto"`` (FCL from :attr:`FCL_MIN_OBSTACLES`
-        obstacles on). The results are identical; only the time differs.
+        How :meth:`clearances` with a cut-off and :meth:`in_collision` find the candidate pairs:
+        ``"bounds"`` (vectorised bounding volumes, :class:`~.bounds.PairBounds`), ``"fcl"``
+        (python-fcl AABB trees, then the same bounds on the pairs it reports) or ``"auto"`` (FCL
+        from :attr:`FCL_MIN_OBSTACLES` obstacles on). The results are identical; only the time
+        differs.
     """
 
-    #: With ``broadphase="auto"``, use FCL's AABB trees from this many obstacles on (below it the
-    #: numpy bounds are faster; crossover measured with benchmarks/bench_geometry.py --scaling).
-    FCL_MIN_OBSTACLES = 400
+    #: With ``broadphase="auto"``, use FCL's AABB trees from this many obstacles on. Below it the
+    #: numpy bounds are faster (``benchmarks/bench_geometry.py --scaling``, 3 robots, fields at
+    #: the 20-obstacle density, cut-off 1 m: bounds vs FCL 38 vs 71 us at 100 obstacles, 189 vs
+    #: 234 us at 3200, 329 vs 240 us at 6400).
+    FCL_MIN_OBSTACLES = 5000
 
     def __init__(
         self,
@@ -142,7 +145,7 @@ class World:
         self._obs_is_moving = [o.velocity != (0.0, 0.0) for o in obs]
         self._obs_t: float | None = None
         self._obs_at_t: dict[int, Prism] = {}
-        #: Vectorised bounding-volume broad phase (always used by min_clearance / in_collision).
+        #: Vectorised bounding-volume broad phase (every query; min_clearance's branch and bound).
         self.bounds = PairBounds(
             self._body_shapes(self._kinematics(np.zeros(DOF_PER_ROBOT * self._n))),
             self._obs_static,
@@ -407,7 +410,13 @@ class World:
     def _assemble(self, rows: list[tuple], kin: list[tuple], gradients: bool) -> Clearances:
         p = len(rows)
         if p:  # one array per dtype, the fields are column views
-            num = np.array([(r[0], *r[5], *r[6], *r[7]) for r in rows], dtype=float)
+            flat: list[float] = []
+            for r in rows:
+                flat.append(r[0])
+                flat += r[5]
+                flat += r[6]
+                flat += r[7]
+            num = np.array(flat).reshape(p, 10)
             ids = np.array([(r[2], r[3], r[4], r[8]) for r in rows], dtype=int)
             res = Clearances(
                 distance=num[:, 0],
@@ -453,7 +462,7 @@ class World:
         """:meth:`clearances` at q = model.q_from_z(z) (a :class:`~npd_mpc.reduced.ReducedModel`);
         with ``gradients`` also ``grad_z = grad_q @ model.dq_dz(z)`` (P, 2+3N)."""
         zz = np.asarray(z, dtype=float)
-        if not np.all(np.isfinite(zz)):
+        if not math.isfinite(zz.sum()) and not np.all(np.isfinite(zz)):
             raise GeometryError("z must be finite (no NaN/inf)")
         res = self.clearances(model.q_from_z(zz), t=t, cutoff=cutoff, gradients=gradients)
         if gradients:
@@ -467,58 +476,75 @@ class World:
 
         Branch and bound: exact distances in increasing order of the pairs' lower bounds, stopping
         when no remaining bound is below the best distance found."""
-        qq = self._check_q(q)
-        t = self._check_t(t)
-        kin, cen = self._pose(qq)
-        best = _INF
+        kin, cen = self._pose(self._check_q(q))
+        best = self._min_obstacle(kin, cen, self._check_t(t), _INF)
+        return self._min_platform(kin, best) if self.platform_pairs else best
+
+    def min_clearance_split(self, q: ArrayLike, t: float = 0.0) -> tuple[float, float]:
+        """(smallest body-obstacle clearance, smallest platform-pair clearance) [m] at q, time t
+        [s]; inf where there is no such pair (as :meth:`min_clearance`, per group)."""
+        kin, cen = self._pose(self._check_q(q))
+        obstacle = self._min_obstacle(kin, cen, self._check_t(t), _INF)
+        return obstacle, self._min_platform(kin, _INF) if self.platform_pairs else _INF
+
+    def _min_obstacle(
+        self, kin: list[tuple], cen: NDArray[np.complex128], t: float, best: float
+    ) -> float:
+        """min(best, smallest body-obstacle distance) by branch and bound [m]."""
         n_o = len(self.obstacles)
-        if n_o:
-            pb = self.bounds
-            dist = pb.distances(cen, t)
-            lbc = pb.coarse(dist).ravel()
-            dist = dist.ravel()
-            k = int(lbc.argmin())
+        if not n_o:
+            return best
+        pb = self.bounds
+        dist = pb.distances(cen, t)
+        lbc = pb.coarse(dist).ravel()
+        dist = dist.ravel()
+        oc = pb.centres(t)
+        k = int(lbc.argmin())
+        if lbc[k] < best:  # the most promising pair first: a tight bound for the others
             b, o = divmod(k, n_o)
-            oc = pb.centres(t)
             hint = self._refine(k, float(dist[k]), kin, oc)[1]
-            best = prism_distance(
+            d = prism_distance(
                 *self._body_prism(b, kin), *self._obstacle_prism(o, t), disjoint=hint
             )[0]
-            cand = (lbc < best).nonzero()[0]
-            if cand.size > 1:
-                cand = cand[np.argsort(lbc[cand], kind="stable")]
-            shapes: dict[int, Prism] = {}
-            for k, coarse, dk in zip(cand.tolist(), lbc[cand].tolist(), dist[cand].tolist()):
-                if coarse >= best:
-                    break
-                lb, hint = self._refine(k, dk, kin, oc)
-                if lb >= best:
-                    continue
-                b, o = divmod(k, n_o)
-                sa = shapes.get(b)
-                if sa is None:
-                    sa = shapes[b] = self._body_prism(b, kin)
-                d = prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)[0]
-                if d < best:
-                    best = d
-        if self.platform_pairs:
-            for (u, v, bu, bv), cyl in zip(self._platform_pairs, self._platform_cyl):
-                if cyl is not None:  # exactly what prism_distance computes for two cylinders
-                    (xu, yu), (xv, yv) = kin[u][0], kin[v][0]
-                    d = max(math.hypot(xu - xv, yu - yv) - cyl[0] - cyl[1], cyl[2])
-                elif self._platform_bound(kin, u, v, bu, bv) < best:
-                    d = prism_distance(*self._body_prism(bu, kin), *self._body_prism(bv, kin))[0]
-                else:
-                    continue
-                if d < best:
-                    best = d
+            best = min(best, d)
+        cand = (lbc < best).nonzero()[0]
+        if cand.size > 1:
+            cand = cand[np.argsort(lbc[cand], kind="stable")]
+        shapes: dict[int, Prism] = {}
+        for k, coarse, dk in zip(cand.tolist(), lbc[cand].tolist(), dist[cand].tolist()):
+            if coarse >= best:
+                break
+            lb, hint = self._refine(k, dk, kin, oc)
+            if lb >= best:
+                continue
+            b, o = divmod(k, n_o)
+            sa = shapes.get(b)
+            if sa is None:
+                sa = shapes[b] = self._body_prism(b, kin)
+            d = prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)[0]
+            if d < best:
+                best = d
+        return best
+
+    def _min_platform(self, kin: list[tuple], best: float) -> float:
+        """min(best, smallest platform-pair distance) [m]."""
+        for (u, v, bu, bv), cyl in zip(self._platform_pairs, self._platform_cyl):
+            if cyl is not None:  # exactly what prism_distance computes for two cylinders
+                (xu, yu), (xv, yv) = kin[u][0], kin[v][0]
+                d = max(math.hypot(xu - xv, yu - yv) - cyl[0] - cyl[1], cyl[2])
+            elif self._platform_bound(kin, u, v, bu, bv) < best:
+                d = prism_distance(*self._body_prism(bu, kin), *self._body_prism(bv, kin))[0]
+            else:
+                continue
+            if d < best:
+                best = d
         return best
 
     def min_clearance_z(self, z: ArrayLike, model: Any, t: float = 0.0) -> float:
         """:meth:`min_clearance` at q = model.q_from_z(z) (a
         :class:`~npd_mpc.reduced.ReducedModel`) [m]."""
         zz = np.asarray(z, dtype=float)
-        if not np.all(np.isfinite(zz)):
+        if not math.isfinite(zz.sum()) and not np.all(np.isfinite(zz)):
             raise GeometryError("z must be finite (no NaN/inf)")
         return self.min_clearance(model.q_from_z(zz), t)
 

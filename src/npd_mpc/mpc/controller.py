@@ -15,6 +15,7 @@ blocked path) ends the run in a recorded safe stop (``done``).
 from __future__ import annotations
 
 import math
+import time
 from typing import Any
 
 import numpy as np
@@ -169,6 +170,7 @@ class MpcController(Controller):
 
     # ------------------------------------------------------------------ the step
     def __call__(self, t: float, q: FloatArray) -> FloatArray:
+        t_call = time.perf_counter()
         if self.model is None or self.problem is None or self.backend is None:
             self.reset(t, q)
         pr, be, s = self.problem, self.backend, self.settings
@@ -245,7 +247,9 @@ class MpcController(Controller):
         self._u_prev = u.copy()
         self.applied.append(u.copy())
         info = res.as_dict()
-        info.update({"mode": mode, "solve_ms": 1e3 * res.wall_time})
+        # the whole MPC step (references, rollout, clearances, linearisation, solve, fallback
+        # logic): what a control loop waits for
+        info.update({"mode": mode, "solve_ms": 1e3 * (time.perf_counter() - t_call)})
         if mode == "safe_stop" and self.safe_stop_reason:
             info["safe_stop_reason"] = self.safe_stop_reason
         self._info = info

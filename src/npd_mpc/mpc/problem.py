@@ -401,6 +401,7 @@ class MpcProblem:
         vals = list(2.0 * diag) + [2.0 * v for _, _, v in off]
         self.P = sp.csc_matrix((vals, (rows, cols)), shape=(lay.n_w, lay.n_w))
         self.P.sort_indices()
+        self._hessian: sp.csc_matrix | None = None
         prox = np.zeros(lay.n_w)
         prox[lay.z(1).start : lay.s0] = 2.0 * s.w_prox
         self.prox = prox
@@ -410,7 +411,9 @@ class MpcProblem:
 
     def hessian(self) -> sp.csc_matrix:
         """The full symmetric cost Hessian (``P`` holds its upper triangle)."""
-        return (self.P + self.P.T - sp.diags(self.P.diagonal())).tocsc()
+        if self._hessian is None:
+            self._hessian = (self.P + self.P.T - sp.diags(self.P.diagonal())).tocsc()
+        return self._hessian
 
     def q_vector(self, ref: Reference) -> FloatArray:
         """Linear cost term of the QP for references ``ref``."""
