@@ -325,8 +325,9 @@ class World:
             bp.update_obstacles(self._obstacle_shapes(t), max(limit, 0.0) + 1e-6, t, self._moving)
             n_o = len(self.obstacles)
             cb, co = cen.tolist(), pb.centres(t).tolist()
-            flat = [b * n_o + o for b, o in bp.candidates()]
-            dists = [abs(cb[b] - co[o]) for b, o in bp.candidates()]
+            pairs = bp.candidates()
+            flat = [b * n_o + o for b, o in pairs]
+            dists = [abs(cb[b] - co[o]) for b, o in pairs]
         else:
             dist = pb.distances(cen, t)
             keep = pb.below(dist, limit)

@@ -295,9 +295,3 @@ class ClearanceModel:
         out.offset[k, col : col + m] = c[order]  # type: ignore[index]
         out.active[k, col : col + m] = True
         out.labels[k] += [labels[j] for j in order]
-
-    def min_distance(self, z: FloatArray, t: float) -> float:
-        """Smallest clearance [m] at state z and time t (inf without a world)."""
-        if self.world is None:
-            return math.inf
-        return float(self.world.clearances_z(z, self.model, t=t).min)
