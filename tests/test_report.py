@@ -71,7 +71,8 @@ def test_report_files(batch_dir: Path) -> None:
     files = write_report(batch_dir)
     text = files.summary.read_text()
     assert "## Per strategy and family" in text and "## Feasibility test against simulation" in text
-    assert "npd-mpc batch --family small-hole,large-obstacle,corridor,clutter --count 12" in text
+    assert "    npd-mpc batch --family small-hole,large-obstacle,corridor,clutter --count 12 " \
+        "--seed 2 --strategies auto,potential,reconfiguration,mpc-osqp" in text
     csv = pd.read_csv(files.csv)
     assert len(csv) == 48 and "metrics" not in csv.columns
     assert files.parquet is not None and len(pd.read_parquet(files.parquet)) == 48

@@ -206,9 +206,15 @@ def _cell(v: Any) -> str:
     return str(v)
 
 
-def batch_command(meta: dict[str, Any]) -> str:
-    """The ``npd-mpc batch`` command line that made the batch (from its meta table)."""
-    b = meta.get("batch") or {}
+def batch_commands(meta: dict[str, Any]) -> list[str]:
+    """The ``npd-mpc batch`` command lines that filled the database, in order (each invocation,
+    resumptions included, from the meta table)."""
+    runs = meta.get("invocations") or [meta.get("batch") or {}]
+    return [batch_command(b) for b in runs]
+
+
+def batch_command(b: dict[str, Any]) -> str:
+    """The ``npd-mpc batch`` command line of one invocation record of the meta table."""
     a = b.get("args") or {}
     if not a:
         return "(unknown)"
@@ -232,7 +238,8 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
            f"{len(df)} runs on {n_sc} scenarios "
            f"({', '.join(f'{f}: {c}' for f, c in df.groupby('family')['scenario_id'].nunique().items())}), "
            f"strategies: {', '.join(sorted(df['strategy'].unique()))}.", "",
-           f"Command: `{batch_command(meta)}`", ""]
+           "Made by (in order; repeated lines are resumptions):", ""]
+    out += [f"    {c}" for c in batch_commands(meta)] + [""]
     outcomes = df["outcome"].value_counts().to_dict()
     out += ["Outcomes: " + ", ".join(f"{k} {v}" for k, v in sorted(outcomes.items())) + ".", ""]
     vers = meta.get("versions") or {}
