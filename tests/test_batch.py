@@ -208,7 +208,14 @@ def test_dask_cluster_matches_local_workers(tmp_path: Path) -> None:
                       dashboard_address=None, host="127.0.0.1") as cluster:
         s = run_batch(BatchConfig(**common, out=tmp_path / "dask",
                                   scheduler=cluster.scheduler_address), standin_run)
+        # failures and the per-run limit work in Dask's worker threads too
+        run_batch(BatchConfig(families="clutter", count=1, seed=0,
+                              strategies=("potential", "offset"), out=tmp_path / "flaky",
+                              scheduler=cluster.scheduler_address, time_limit=1.0,
+                              progress=False), flaky_run)
     assert s.ran == 12
+    outcomes = {r["strategy"]: r["outcome"] for r in _rows(tmp_path / "flaky")}
+    assert outcomes == {"potential": "error", "offset": "timeout"}
     local, dask = _rows(tmp_path / "local"), _rows(tmp_path / "dask")
     assert len(local) == 12 and _stable(local) == _stable(dask)
 

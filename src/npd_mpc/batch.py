@@ -517,8 +517,10 @@ def _drain(pool: ProcessPoolExecutor, window: int, pending: deque[Task], run_fn:
     try:
         while pending or inflight:
             while pending and len(inflight) < window:
-                t = pending.popleft()
-                inflight[pool.submit(execute_task, t, run_fn)] = t
+                # raises BrokenProcessPool if the pool broke since the last wait: the task
+                # is taken off `pending` only once it is in flight, so it cannot be lost
+                fut = pool.submit(execute_task, pending[0], run_fn)
+                inflight[fut] = pending.popleft()
             finished, _ = wait(inflight, return_when=FIRST_COMPLETED)
             for fut in finished:
                 if isinstance(fut.exception(), BrokenProcessPool):

@@ -256,6 +256,14 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
             "(median over runs), completion time of successful runs [s] (median), MPC solve "
             "time [ms] (median of run medians; 95th percentile of run p95s).", "",
             markdown_table(strategy_table(df)), ""]
+    fails = df[df["success"] != 1]
+    if not fails.empty:
+        why = pd.crosstab(fails["strategy"], fails["sim_status"].fillna(fails["outcome"]))
+        why.index.name, why.columns.name = "strategy", ""
+        out += ["Why unsuccessful runs failed (simulation status: collision = contact, "
+                "infeasible = the strategy found no admissible plan, stopped = the controller "
+                "ended the run early, e.g. the MPC's safe stop on a blocked path; error, "
+                "timeout as recorded by the runner):", "", markdown_table(why, index=True), ""]
     conf = feasibility_confusion(df)
     out += ["## Feasibility test against simulation", ""]
     if conf is None:
@@ -310,8 +318,9 @@ def _figures(df: pd.DataFrame, directory: Path) -> list[Path]:
         ax.bar(np.arange(len(families)) + k * width, rates, width, label=s)
     ax.set_xticks(np.arange(len(families)) + 0.4 - width / 2, families)
     ax.set_ylabel("success rate")
-    ax.set_ylim(0, 1.05)
-    ax.legend(fontsize=8, ncol=3)
+    ax.set_ylim(0, 1.3)
+    ax.set_yticks(np.linspace(0, 1, 6))
+    ax.legend(fontsize=8, ncol=min(6, len(strategies)), loc="upper center")
     ax.set_title("Success rate per strategy and family")
     paths.append(_save(fig, directory / "success_rate.png"))
 
