@@ -163,7 +163,7 @@ def decompose(team: Team, q: ArrayLike, *, singular_tol: float = SINGULAR_X_TOL)
     Raises :class:`SingularityError` when some |X_i| < ``singular_tol`` [m] (xi_x, xi_y blow up).
     """
     qq = team.check_q(q)
-    locked, jac, gens, body = _parts(team)(qq)
+    locked, jac, gens, body = _parts(team).call_all(qq)
     X = body[0]
     check_singularity(X, singular_tol)
     xi_h = shape_basis(gens, qq[2::DOF_PER_ROBOT])

@@ -13,6 +13,7 @@ kept exactly by construction.
 from __future__ import annotations
 
 from functools import cached_property
+from typing import TypeVar
 
 import casadi as ca
 import numpy as np
@@ -20,6 +21,9 @@ from numpy.typing import ArrayLike
 
 from .errors import ConfigurationError
 from .team import DOF_PER_ROBOT, FloatArray, NumericFunction, Team, arm_xy
+
+#: A CasADi symbol type: the expressions below work on SX and on MX graphs alike.
+Sym = TypeVar("Sym", ca.SX, ca.MX)
 
 
 class ReducedModel:
@@ -66,7 +70,7 @@ class ReducedModel:
         return self.team.n_u
 
     # ------------------------------------------------------------------ symbolic model
-    def dynamics_expr(self, z: ca.SX | ca.MX, u: ca.SX | ca.MX) -> ca.SX | ca.MX:
+    def dynamics_expr(self, z: Sym, u: Sym) -> Sym:
         """z_dot as a CasADi expression of symbols ``z`` (2+3N) and ``u`` (2+2N)."""
         n = self.team.n_robots
         ux, uy = u[0], u[1]
@@ -82,7 +86,7 @@ class ReducedModel:
             ]
         return ca.vertcat(*rows)
 
-    def q_expr(self, z: ca.SX | ca.MX) -> ca.SX | ca.MX:
+    def q_expr(self, z: Sym) -> Sym:
         """The full configuration q(z) as a CasADi expression."""
         n = self.team.n_robots
         rows = []
@@ -135,19 +139,19 @@ class ReducedModel:
 
     def f(self, z: ArrayLike, u: ArrayLike) -> FloatArray:
         """z_dot = f(z, u)."""
-        return self.num["f"](self._check_z(z), np.asarray(u, dtype=float))  # type: ignore[return-value]
+        return self.num["f"](self._check_z(z), np.asarray(u, dtype=float))
 
     def step(self, z: ArrayLike, u: ArrayLike, dt: float) -> FloatArray:
         """One RK4 step of length ``dt`` [s] with ``u`` held constant."""
-        return self.num["rk4"](self._check_z(z), np.asarray(u, dtype=float), dt)  # type: ignore[return-value]
+        return self.num["rk4"](self._check_z(z), np.asarray(u, dtype=float), dt)
 
     def q_from_z(self, z: ArrayLike) -> FloatArray:
         """The full configuration q (5N,) of reduced state z."""
-        return self.num["q_of_z"](self._check_z(z))  # type: ignore[return-value]
+        return self.num["q_of_z"](self._check_z(z))
 
     def dq_dz(self, z: ArrayLike) -> FloatArray:
         """Jacobian dq/dz, shape (5N, 2+3N)."""
-        return self.num["dq_dz"](self._check_z(z))  # type: ignore[return-value]
+        return self.num["dq_dz"](self._check_z(z))
 
     def z_from_q(self, q: ArrayLike) -> FloatArray:
         """Reduced state of q: p_c = mean of end-effectors, and each robot's (phi, alpha, beta)."""

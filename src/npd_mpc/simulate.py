@@ -194,12 +194,12 @@ def simulate(
     def f(q: FloatArray, u: FloatArray) -> FloatArray:
         qd = qdot_locked(q, u)
         if parts is not None:
-            _, jac, gens, _ = parts(q)
+            _, jac, gens, _ = parts.call_all(q)
             xi_h = shape_basis(gens, q[2::DOF_PER_ROBOT])
             if xi_h.shape[1]:
                 lam = -grasp_gain * (jac @ xi_h).T @ (grasp_map(q) - hd)
                 qd = qd + xi_h @ lam
-        return qd  # type: ignore[return-value]
+        return qd
 
     ts = [t0]
     qs = [qk.copy()]

@@ -88,17 +88,24 @@ class NumericFunction:
         self._shapes = [(r,) if c == 1 else (r, c) for r, c in shapes]
         self._out = [np.zeros(r * c) for r, c in shapes]
         self._buf, self._eval = self.function.buffer()
+        # (casadi's stubs declare a size argument that the Python binding does not take)
         for k, a in enumerate(self._in):
-            self._buf.set_arg(k, memoryview(a))
+            self._buf.set_arg(k, memoryview(a))  # type: ignore[call-arg, arg-type]
         for k, a in enumerate(self._out):
-            self._buf.set_res(k, memoryview(a))
+            self._buf.set_res(k, memoryview(a))  # type: ignore[call-arg, arg-type]
 
-    def __call__(self, *args: ArrayLike) -> FloatArray | tuple[FloatArray, ...]:
+    def call_all(self, *args: ArrayLike) -> tuple[FloatArray, ...]:
+        """Evaluate and return every output (fresh arrays), in the function's output order."""
         for dst, a in zip(self._in, args):
             dst[:] = np.ravel(a, order="F")
         self._eval()
-        res = tuple(o.reshape(shape, order="F").copy() for o, shape in zip(self._out, self._shapes))
-        return res[0] if len(res) == 1 else res
+        return tuple(o.reshape(shape, order="F").copy() for o, shape in zip(self._out, self._shapes))
+
+    def __call__(self, *args: ArrayLike) -> FloatArray:
+        """Evaluate a single-output function; use :meth:`call_all` for several outputs."""
+        if len(self._out) != 1:
+            raise TypeError(f"{self.function.name()} has {len(self._out)} outputs; use .call_all()")
+        return self.call_all(*args)[0]
 
 
 def _build_symbolic(l1s: Sequence[float], l2s: Sequence[float]) -> SymbolicKinematics:
