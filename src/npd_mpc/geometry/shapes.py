@@ -201,7 +201,19 @@ class _Obstacle:
 
 
 @dataclass(frozen=True)
-class CylinderObstacle(_Obstacle):
+class _CentredObstacle(_Obstacle):
+    """An obstacle placed by its ``center`` (x, y) [m] at t = 0."""
+
+    center: tuple[float, float]
+
+    def position_at(self, t: float = 0.0) -> tuple[float, float]:
+        """Centre at time ``t`` [s]: center + velocity t."""
+        dx, dy = self._offset(t)
+        return (self.center[0] + dx, self.center[1] + dy)
+
+
+@dataclass(frozen=True)
+class CylinderObstacle(_CentredObstacle):
     """Vertical cylinder: ``center`` (x, y) [m] at t = 0, ``radius`` [m], ``height`` [m] (z in
     [bottom, bottom + height]), constant ``velocity`` [m/s]."""
 
@@ -217,18 +229,13 @@ class CylinderObstacle(_Obstacle):
         _positive(who, "radius", self.radius)
         self._check_common(who)
 
-    def position_at(self, t: float = 0.0) -> tuple[float, float]:
-        """Centre at time ``t`` [s]: center + velocity t."""
-        dx, dy = self._offset(t)
-        return (self.center[0] + dx, self.center[1] + dy)
-
     def footprint(self, t: float = 0.0) -> tuple[list, float]:
         """(core vertices, disc radius) of the 2-D footprint at time ``t``: the centre and radius."""
         return [self.position_at(t)], float(self.radius)
 
 
 @dataclass(frozen=True)
-class BoxObstacle(_Obstacle):
+class BoxObstacle(_CentredObstacle):
     """Box: ``center`` (x, y) [m] at t = 0, ``size`` (length along yaw, width) [m], ``yaw`` [rad],
     ``height`` [m] (z in [bottom, bottom + height]), constant ``velocity`` [m/s]."""
 
@@ -248,11 +255,6 @@ class BoxObstacle(_Obstacle):
         object.__setattr__(self, "size", size)
         _finite(who, "yaw", self.yaw)
         self._check_common(who)
-
-    def position_at(self, t: float = 0.0) -> tuple[float, float]:
-        """Centre at time ``t`` [s]: center + velocity t."""
-        dx, dy = self._offset(t)
-        return (self.center[0] + dx, self.center[1] + dy)
 
     def footprint(self, t: float = 0.0) -> tuple[list, float]:
         """(CCW corner list, 0.0) of the footprint at time ``t``."""
