@@ -65,6 +65,8 @@ class FeasibilityReport:
     Tc: float
     robots: list[RobotBound] = field(default_factory=list)
     reason: str = ""
+    #: the reconfiguration the verdict is about (None when none is admissible); not serialised
+    plan: ReconfigurationPlan | None = field(default=None, repr=False, compare=False)
 
     @property
     def T_bar(self) -> float:
@@ -127,12 +129,15 @@ def feasibility_test(
     *,
     duration: float | None = None,
     plan: ReconfigurationPlan | None = None,
+    t0: float = 0.0,
 ) -> FeasibilityReport:
     """Run the test on a scenario, or on ``(team, q0, world, velocity, params)``.
 
     ``params`` holds ``gamma``, ``eps1``, ``eps2``, ``mu``, ``margin`` (defaults of
     :class:`~npd_mpc.scenario.ReconfigurationSettings` for missing keys); ``duration`` [s] is how
-    far ahead obstacles matter (default: the scenario's, else 60 s).
+    far ahead obstacles matter (default: the scenario's, else 60 s); ``t0`` [s] the start time
+    (moving obstacles are taken there). Without ``plan`` the reconfiguration is planned here
+    (:attr:`FeasibilityReport.plan`).
     """
     from .scenario import ReconfigurationSettings, Scenario
 
@@ -156,11 +161,11 @@ def feasibility_test(
     duration = 60.0 if duration is None else float(duration)
     qq = team.check_q(q0)
     frame = TravelFrame.of(velocity)  # type: ignore[arg-type]
-    tc = world.time_to_contact(qq, frame.speed * frame.d, horizon=duration)
+    tc = world.time_to_contact(qq, frame.speed * frame.d, t0=t0, horizon=duration)
     if plan is None:
         try:
             plan = plan_reconfiguration(team, qq, world, frame.speed * frame.d, duration,
-                                        margin=p.margin, mu=p.mu)
+                                        margin=p.margin, mu=p.mu, t0=t0)
         except InfeasibleError as e:
             return FeasibilityReport(False, tc, [], str(e))
     robots = []
@@ -171,7 +176,7 @@ def feasibility_test(
             float(plan.Y_d[i]), gamma=p.gamma, eps1=p.eps1, eps2=p.eps2, speed=frame.speed,
             phi_err0=float(wrap(qq[j + 2] - frame.theta)), index=i,
         ))
-    report = FeasibilityReport(True, tc, robots)
+    report = FeasibilityReport(True, tc, robots, plan=plan)
     if not robots:
         report.reason = "no robot needs to move: the straight path clears every obstacle"
     else:

@@ -38,8 +38,7 @@ def run_metrics(result: SimulationResult, scenario_name: str, strategy: str,
     rel = pc - pc[0]
     path_err = np.abs(rel @ frame.n)
     track = np.hypot(*(rel - np.outer(result.t - result.t[0], frame.speed * frame.d)).T)
-    clear = result.clearance
-    min_clear = float(np.min(clear)) if clear is not None and clear.size else math.inf
+    min_clear = result.min_clearance
     collided = bool(min_clear < 0.0)
     ran_to_end = result.final_time >= result.t[0] + duration - 0.5 * result.dt
     phi_end = result.q[-1, 2::DOF_PER_ROBOT]

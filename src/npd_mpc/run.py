@@ -72,6 +72,7 @@ def run_scenario(scenario: Scenario, strategy: str | None = None, out_dir: str |
         result = simulate(
             team, q0, controller, sc.duration, dt=sc.dt, control_period=sc.control_period,
             grasp_gain=sc.team.grasp_gain, world=world, stop_on_collision=True,
+            clearance="minimum",
             progress=f"{sc.name}/{kind}" if progress else False,
         )
     except InfeasibleError as e:

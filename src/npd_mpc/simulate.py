@@ -20,15 +20,16 @@ from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
+import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 from tqdm.auto import tqdm
 
 from .decomposition import _parts, shape_basis
 from .errors import ConfigurationError
-from .team import COORDINATE_NAMES, DOF_PER_ROBOT, FloatArray, Team
+from .team import COORDINATE_NAMES, DOF_PER_ROBOT, FloatArray, NumericFunction, Team
 
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import World
@@ -91,7 +92,8 @@ class SimulationResult:
 
     ``u[k]`` is the input applied on [t[k], t[k+1]) (the last row repeats the last input).
     ``grasp_error[k] = |h(q[k]) - h_d|`` [m]; ``X[k]`` the arms' X_i [m]; ``clearance[k]`` the
-    minimum clearance [m] over all bodies when a world was given (else None).
+    minimum clearance [m] over all bodies when a world was given (else None; NaN at steps the
+    ``"minimum"`` clearance mode did not need, see :func:`simulate`).
     """
 
     team: Team
@@ -115,14 +117,23 @@ class SimulationResult:
         return self.status == "completed"
 
     @property
+    def min_clearance(self) -> float:
+        """Smallest clearance over the run [m] (inf without a world). Exact in both ``clearance``
+        modes of :func:`simulate` (NaN steps of :attr:`clearance` are certainly above it)."""
+        if self.clearance is None or not self.clearance.size:
+            return math.inf
+        return float(np.nanmin(self.clearance))
+
+    @property
     def final_time(self) -> float:
         """Last recorded time [s]."""
         return float(self.t[-1])
 
     def object_path(self) -> FloatArray:
         """Centroid of the end-effectors p_c at every step [m], shape (K, 2)."""
-        ee = np.stack([self.team.num.ee_positions(qk) for qk in self.q])  # (K, 2, N)
-        return ee.mean(axis=2)
+        k, n = len(self.q), self.team.n_robots
+        ee = np.asarray(self.team.sym.ee_positions.map(k)(self.q.T))  # (2, K N), N per sample
+        return ee.reshape(2, k, n).mean(axis=2).T
 
     def to_csv(self, path: str | Path) -> Path:
         """Write ``t, x1,y1,phi1,alpha1,beta1, ..., ux,uy,ur1..urN,ut1..utN``, one row per
@@ -149,6 +160,149 @@ class SimulationResult:
         return path
 
 
+ClearanceMode = Literal["every_step", "minimum"]
+
+
+#: Compiled plant blocks per (team, dt, steps): a team's rollouts and runs share them (a Team is
+#: equal to another with the same link lengths). One process evaluates them at a time.
+_BLOCKS: dict[tuple[Team, float, int], NumericFunction] = {}
+
+
+class _Plant:
+    """The RK4 plant: ``block(q, u, m)`` integrates m steps of ``dt`` with ``u`` held and returns
+    the states (m, 5N), grasp errors |h - h_d| (m,) and arm X_i (m, N) after each step.
+
+    Without grasp-shape control the whole control period is one compiled CasADi evaluation (the
+    RK4 steps unrolled by ``mapaccum``: ~15 us for 5 steps of N = 3, against ~30 us per step
+    through numpy); with it, the shape basis (an SVD per evaluation) is stepped in numpy."""
+
+    def __init__(self, team: Team, dt: float, hd: FloatArray, grasp_gain: float) -> None:
+        self.team, self.dt, self.hd = team, dt, hd
+        self.grasp_gain = grasp_gain
+        self._parts = _parts(team) if grasp_gain > 0 else None
+
+    def _compiled(self, m: int) -> NumericFunction:
+        key = (self.team, self.dt, m)
+        fn = _BLOCKS.get(key)
+        if fn is None:
+            team, dt, sym = self.team, self.dt, self.team.sym
+            q = ca.SX.sym("q", team.n_q)
+            u = ca.SX.sym("u", team.n_u)
+            hd = ca.SX.sym("hd", self.hd.size)
+            k1 = sym.qdot_locked(q, u)
+            k2 = sym.qdot_locked(q + 0.5 * dt * k1, u)
+            k3 = sym.qdot_locked(q + 0.5 * dt * k2, u)
+            k4 = sym.qdot_locked(q + dt * k3, u)
+            qn = q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            step = ca.Function("rk4_step", [q, u, hd],
+                               [qn, ca.norm_2(sym.grasp_map(qn) - hd), sym.arm_body(qn)[0, :].T])
+            qm, um, hm = (ca.MX.sym(n, v.sparsity()) for n, v in (("q", q), ("u", u), ("hd", hd)))
+            outs = step.mapaccum("rk4_block", m)(qm, ca.repmat(um, 1, m), ca.repmat(hm, 1, m))
+            fn = NumericFunction(ca.Function("plant_block", [qm, um, hm], outs))
+            if len(_BLOCKS) >= 64:
+                _BLOCKS.pop(next(iter(_BLOCKS)))
+            _BLOCKS[key] = fn
+        return fn
+
+    def block(self, q: FloatArray, u: FloatArray, m: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+        if self._parts is None:
+            qs, ge, xs = self._compiled(m).call_all(q, u, self.hd)
+            return qs.reshape(self.team.n_q, m).T, ge.reshape(m), xs.reshape(self.team.n_robots, m).T
+        num, dt = self.team.num, self.dt
+        qs, ge, xs = np.empty((m, q.size)), np.empty(m), np.empty((m, self.team.n_robots))
+        for j in range(m):
+            k1 = self._f(q, u)
+            k2 = self._f(q + 0.5 * dt * k1, u)
+            k3 = self._f(q + 0.5 * dt * k2, u)
+            k4 = self._f(q + dt * k3, u)
+            q = q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            qs[j] = q
+            if not np.all(np.isfinite(q)):
+                qs[j + 1 :], ge[j:], xs[j:] = np.nan, np.nan, np.nan
+                break
+            ge[j] = float(np.linalg.norm(num.grasp_map(q) - self.hd))
+            xs[j] = num.arm_body(q)[0]
+        return qs, ge, xs
+
+    def _f(self, q: FloatArray, u: FloatArray) -> FloatArray:
+        assert self._parts is not None
+        qd = self.team.num.qdot_locked(q, u)
+        _, jac, gens, _ = self._parts.call_all(q)
+        xi_h = shape_basis(gens, q[2::DOF_PER_ROBOT])
+        if xi_h.shape[1]:
+            lam = -self.grasp_gain * (jac @ xi_h).T @ (self.team.num.grasp_map(q) - self.hd)
+            qd = qd + xi_h @ lam
+        return qd
+
+
+class _ClearanceLog:
+    """Per-step clearances of a run against ``world`` (see ``clearance`` of :func:`simulate`).
+
+    Platform pairs are exact at every step (closed form, vectorised). The body-obstacle part is
+    exact at every step in ``"every_step"`` mode; in ``"minimum"`` mode it is evaluated only where
+    its vectorised lower bound says it may matter: online where contact (or ``stop_clearance``)
+    is possible, and at the end by branch and bound over the steps, in increasing order of their
+    bounds, until no bound is below the smallest clearance found. So the run's minimum clearance
+    and its contact detection are exact; steps never evaluated hold NaN (their clearance is
+    certainly above the minimum)."""
+
+    def __init__(self, world: World, mode: str, stop: float | None) -> None:
+        self.world, self.mode, self.stop = world, mode, stop
+        self.q: list[FloatArray] = []
+        self.t: list[FloatArray] = []
+        self.plat: list[FloatArray] = []
+        self.obst: list[FloatArray] = []
+        self.lb: list[FloatArray] = []
+        self.hit_value = math.nan  # clearance [m] of the step add() last reported
+
+    def add(self, qs: FloatArray, ts: FloatArray) -> int | None:
+        """Record steps ``qs`` (m, 5N) at ``ts``; the first row whose clearance is below the
+        stop level (None if none or no stop level)."""
+        w = self.world
+        if self.mode == "every_step":
+            plat = w.platform_clearances(qs)
+            lb = np.full(len(ts), -np.inf)
+            obst = np.array([w.min_clearance_obstacles(q, t) for q, t in zip(qs, ts.tolist())])
+        else:
+            lb, plat = w.clearance_bounds(qs, ts)
+            obst = np.full(len(ts), np.nan)
+            if self.stop is not None:
+                for j in np.flatnonzero(lb < self.stop).tolist():
+                    obst[j] = w.min_clearance_obstacles(qs[j], float(ts[j]))
+        self.q.append(qs)
+        self.t.append(ts)
+        self.plat.append(plat)
+        self.obst.append(obst)
+        self.lb.append(lb)
+        if self.stop is None:
+            return None
+        below = np.flatnonzero((plat < self.stop) | (obst < self.stop))
+        if not below.size:
+            return None
+        j = int(below[0])
+        self.hit_value = float(np.fmin(plat[j], obst[j]))
+        return j
+
+    def finish(self, n: int) -> FloatArray:
+        """The (n,) clearance series of the first n steps, its minimum made exact."""
+        if not self.q:
+            return np.zeros(0)
+        qs, ts = np.concatenate(self.q)[:n], np.concatenate(self.t)[:n]
+        plat, obst = np.concatenate(self.plat)[:n], np.concatenate(self.obst)[:n]
+        lb = np.concatenate(self.lb)[:n]
+        known = ~np.isnan(obst)
+        best = min(float(plat.min()) if n else math.inf,
+                   float(obst[known].min()) if known.any() else math.inf)
+        todo = np.flatnonzero(~known)
+        for j in todo[np.argsort(lb[todo], kind="stable")].tolist():
+            if lb[j] >= best:
+                break
+            obst[j] = self.world.min_clearance_obstacles(qs[j], float(ts[j]))
+            best = min(best, obst[j])
+        out = np.where(np.isnan(obst), np.where(plat <= lb, plat, np.nan), np.minimum(plat, obst))
+        return out
+
+
 def simulate(
     team: Team,
     q0: ArrayLike,
@@ -161,6 +315,8 @@ def simulate(
     h_d: ArrayLike | None = None,
     world: World | None = None,
     stop_on_collision: bool = False,
+    stop_clearance: float = 0.0,
+    clearance: ClearanceMode = "every_step",
     x_tol: float = 1e-3,
     t0: float = 0.0,
     progress: bool | str = False,
@@ -173,8 +329,13 @@ def simulate(
     controller: returns mode inputs every ``control_period`` [s].
     duration: simulated time [s]. dt: RK4 step [s]; ``control_period`` is rounded to a multiple.
     grasp_gain: k of the grasp-shape control (0 disables it); h_d: desired grasp (default h(q0)).
-    world: if given, the minimum clearance is recorded every step; with ``stop_on_collision``
-        the run ends at the first contact (status ``"collision"``).
+    world: if given, the minimum clearance is recorded; with ``stop_on_collision`` the run ends at
+        the first step whose clearance is below ``stop_clearance`` [m] (default 0: contact; status
+        ``"collision"``).
+    clearance: ``"every_step"`` evaluates the exact clearance at every step; ``"minimum"`` only
+        where it can matter (see :class:`_ClearanceLog`): contact detection and
+        :attr:`SimulationResult.min_clearance` stay exact, other steps of
+        :attr:`SimulationResult.clearance` are NaN. Several times cheaper far from obstacles.
     x_tol: |X_i| [m] below which the run stops with status ``"singularity"``.
     progress: show a progress bar (str: its label) when the run takes more than 2 s of wall time.
     """
@@ -183,30 +344,25 @@ def simulate(
         raise ConfigurationError(
             f"duration, dt and control_period must be > 0 s; got {duration}, {dt}, {control_period}"
         )
+    if clearance not in ("every_step", "minimum"):
+        raise ConfigurationError(f"clearance must be 'every_step' or 'minimum', got {clearance!r}")
+    if not math.isfinite(stop_clearance):
+        raise ConfigurationError(f"stop_clearance must be finite [m], got {stop_clearance}")
     ratio = max(1, round(control_period / dt))
     n_steps = int(math.ceil(duration / dt - 1e-9))
     hd = team.grasp_map(qk) if h_d is None else np.asarray(h_d, dtype=float)
-    qdot_locked = team.num.qdot_locked
-    grasp_map = team.num.grasp_map
-    arm_body = team.num.arm_body
-    parts = _parts(team) if grasp_gain > 0 else None
+    plant = _Plant(team, dt, hd, grasp_gain)
+    num = team.num
 
-    def f(q: FloatArray, u: FloatArray) -> FloatArray:
-        qd = qdot_locked(q, u)
-        if parts is not None:
-            _, jac, gens, _ = parts.call_all(q)
-            xi_h = shape_basis(gens, q[2::DOF_PER_ROBOT])
-            if xi_h.shape[1]:
-                lam = -grasp_gain * (jac @ xi_h).T @ (grasp_map(q) - hd)
-                qd = qd + xi_h @ lam
-        return qd
-
-    ts = [t0]
-    qs = [qk.copy()]
-    us: list[FloatArray] = []
-    ge = [float(np.linalg.norm(grasp_map(qk) - hd))]
-    Xs = [arm_body(qk)[0].copy()]
-    clear = [world.min_clearance(qk, t0)] if world is not None else None
+    q_blocks = [qk.copy()[None, :]]
+    ge_blocks = [np.array([float(np.linalg.norm(num.grasp_map(qk) - hd))])]
+    x_blocks = [num.arm_body(qk)[0].copy()[None, :]]
+    u_runs: list[tuple[FloatArray, int]] = []  # (u, number of steps it was applied)
+    log = None
+    if world is not None:
+        log = _ClearanceLog(world, clearance, stop_clearance if stop_on_collision else None)
+        log.add(qk[None, :], np.array([t0]))  # an initial contact is recorded, not a stop
+    n_done = 0  # integration steps recorded
     ctrl_idx: list[int] = []
     infos: list[dict[str, Any]] = []
     status, reason = "completed", ""
@@ -216,75 +372,81 @@ def simulate(
     bar = tqdm(total=n_steps, desc=label, unit="step", delay=2.0, disable=not progress, leave=False)
     try:
         controller.reset(t0, qk.copy())
-        for k in range(n_steps):
+        while n_done < n_steps:
+            k = n_done
             t = t0 + k * dt
-            if k % ratio == 0:
-                if controller.done:
-                    status, reason = (
-                        "stopped",
-                        f"controller {controller.name} finished at t = {t:.3f} s",
-                    )
-                    break
-                try:
-                    u = np.asarray(controller(t, qk.copy()), dtype=float).reshape(-1)
-                except Exception as e:  # recorded, never lost: the run so far is kept
-                    status = "controller_error"
-                    reason = (
-                        f"controller {controller.name} raised at t = {t:.3f} s: "
-                        f"{type(e).__name__}: {e}"
-                    )
-                    break
-                if u.shape != (team.n_u,) or not np.all(np.isfinite(u)):
-                    status = "controller_error"
-                    reason = (
-                        f"controller {controller.name} returned u of shape {u.shape} "
-                        f"(expected ({team.n_u},), finite) at t = {t:.3f} s"
-                    )
-                    break
-                ctrl_idx.append(k)
-                infos.append({"t": t, **controller.info()})
-            k1 = f(qk, u)
-            k2 = f(qk + 0.5 * dt * k1, u)
-            k3 = f(qk + 0.5 * dt * k2, u)
-            k4 = f(qk + dt * k3, u)
-            q_next = qk + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            us.append(u)
-            if not np.all(np.isfinite(q_next)):
-                status, reason = "non_finite", f"state became non-finite at t = {t + dt:.3f} s"
+            if controller.done:
+                status, reason = "stopped", f"controller {controller.name} finished at t = {t:.3f} s"
                 break
-            qk = q_next
-            ts.append(t + dt)
-            qs.append(qk)
-            ge.append(float(np.linalg.norm(grasp_map(qk) - hd)))
-            X = arm_body(qk)[0].copy()
-            Xs.append(X)
-            bar.update(1)
-            if clear is not None:
-                clear.append(world.min_clearance(qk, t + dt))  # type: ignore[union-attr]
-                if stop_on_collision and clear[-1] < 0.0:
-                    status = "collision"
-                    reason = f"contact (clearance {clear[-1]:.4f} m) at t = {t + dt:.3f} s"
-                    break
-            bad = np.flatnonzero(np.abs(X) < x_tol)
-            if bad.size:
-                i = int(bad[0])
+            try:
+                u = np.asarray(controller(t, qk.copy()), dtype=float).reshape(-1)
+            except Exception as e:  # recorded, never lost: the run so far is kept
+                status = "controller_error"
+                reason = (
+                    f"controller {controller.name} raised at t = {t:.3f} s: {type(e).__name__}: {e}"
+                )
+                break
+            if u.shape != (team.n_u,) or not np.all(np.isfinite(u)):
+                status = "controller_error"
+                reason = (
+                    f"controller {controller.name} returned u of shape {u.shape} "
+                    f"(expected ({team.n_u},), finite) at t = {t:.3f} s"
+                )
+                break
+            ctrl_idx.append(k)
+            infos.append({"t": t, **controller.info()})
+            m = min(ratio, n_steps - k)
+            qs, ge, xs = plant.block(qk, u, m)
+            ts = t0 + dt * np.arange(k + 1, k + m + 1)
+            # the first step that ends the run, and why (same order of checks as step by step)
+            finite = np.isfinite(qs).all(axis=1)
+            keep = m if finite.all() else int(np.argmin(finite))
+            end, why = keep, "non_finite" if keep < m else ""
+            hit = log.add(qs[:keep], ts[:keep]) if log is not None else None
+            sing = np.flatnonzero((np.abs(xs[:keep]) < x_tol).any(axis=1))
+            if hit is not None and (not sing.size or hit <= sing[0]):
+                end, why = hit + 1, "collision"
+            elif sing.size:
+                end, why = int(sing[0]) + 1, "singularity"
+            q_blocks.append(qs[:end])
+            ge_blocks.append(ge[:end])
+            x_blocks.append(xs[:end])
+            u_runs.append((u, end))
+            n_done += end
+            bar.update(end)
+            if end:
+                qk = qs[end - 1].copy()
+            if why == "non_finite":
+                status, reason = "non_finite", f"state became non-finite at t = {ts[keep]:.3f} s"
+                break
+            if why == "collision":
+                c = log.hit_value if log is not None else math.nan
+                status = "collision"
+                what = "contact" if stop_clearance == 0.0 else f"below {stop_clearance:g} m"
+                reason = f"{what} (clearance {c:.4f} m) at t = {ts[end - 1]:.3f} s"
+                break
+            if why == "singularity":
+                X = xs[end - 1]
+                i = int(np.flatnonzero(np.abs(X) < x_tol)[0])
                 status = "singularity"
                 reason = (
                     f"robot {i} (0-based) reached X = {X[i]:.2e} m (|X| < {x_tol:g} m) at "
-                    f"t = {t + dt:.3f} s: the xi_x/xi_y modes are singular there"
+                    f"t = {ts[end - 1]:.3f} s: the xi_x/xi_y modes are singular there"
                 )
                 break
     finally:
         bar.close()
-    us.append(u)
+    n = n_done + 1
+    u_rows = [np.repeat(uu[None, :], c, axis=0) for uu, c in u_runs] + [u[None, :]]
+    clear = log.finish(n) if log is not None else None
     return SimulationResult(
         team=team,
-        t=np.asarray(ts),
-        q=np.asarray(qs),
-        u=np.asarray(us[: len(ts)]),
-        grasp_error=np.asarray(ge),
-        X=np.asarray(Xs),
-        clearance=None if clear is None else np.asarray(clear),
+        t=t0 + dt * np.arange(n),
+        q=np.concatenate(q_blocks),
+        u=np.concatenate(u_rows)[:n],
+        grasp_error=np.concatenate(ge_blocks),
+        X=np.concatenate(x_blocks),
+        clearance=clear,
         status=status,
         reason=reason,
         wall_time=time.perf_counter() - wall0,

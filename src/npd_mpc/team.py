@@ -97,7 +97,10 @@ class NumericFunction:
     def call_all(self, *args: ArrayLike) -> tuple[FloatArray, ...]:
         """Evaluate and return every output (fresh arrays), in the function's output order."""
         for dst, a in zip(self._in, args):
-            dst[:] = np.ravel(a, order="F")
+            if type(a) is np.ndarray and a.ndim == 1:  # the hot path: skip np.ravel's overhead
+                dst[:] = a
+            else:
+                dst[:] = np.ravel(a, order="F")
         self._eval()
         return tuple(o.reshape(shape, order="F").copy() for o, shape in zip(self._out, self._shapes))
 
@@ -159,11 +162,18 @@ def _build_symbolic(l1s: Sequence[float], l2s: Sequence[float]) -> SymbolicKinem
 
 
 class _NumericKinematics:
-    """:class:`NumericFunction` wrappers of every :class:`SymbolicKinematics` function."""
+    """:class:`NumericFunction` wrappers of every :class:`SymbolicKinematics` function (each
+    built on first use: a run needs only a few of them)."""
 
     def __init__(self, sym: SymbolicKinematics) -> None:
-        for name in SymbolicKinematics.__dataclass_fields__:
-            setattr(self, name, NumericFunction(getattr(sym, name)))
+        self._sym = sym
+
+    def __getattr__(self, name: str) -> NumericFunction:
+        if name.startswith("_") or name not in SymbolicKinematics.__dataclass_fields__:
+            raise AttributeError(name)
+        fn = NumericFunction(getattr(self._sym, name))
+        setattr(self, name, fn)  # found by normal lookup from now on
+        return fn
 
     ee_positions: NumericFunction
     arm_body: NumericFunction

@@ -7,6 +7,7 @@ footprint by Newton steps from the left. Lengths in metres, times in seconds, ve
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 
@@ -179,6 +180,67 @@ class PairBounds:
         """(B, O) lower bounds [m] from :meth:`distances` (circle gap or vertical gap, the larger;
         :meth:`refine` adds the diagonal case)."""
         return np.maximum(dist - self._rsum_balls, self._gap_balls)
+
+    def coarse_min(self, centres: np.ndarray, times: np.ndarray) -> np.ndarray:
+        """(K,) lower bound [m] of the smallest body-obstacle distance of K poses at once: the
+        :meth:`coarse` bound of every pair, minimised per pose. ``centres`` (K, B) complex body
+        bounding-circle centres, ``times`` (K,) [s] (obstacles move with their velocities)."""
+        k = centres.shape[0]
+        if self._c0.size == 0:
+            return np.full(k, np.inf)
+        if self.moving:
+            oc = self._c0[None, :] + np.asarray(times, dtype=float)[:, None] * self._vel[None, :]
+        else:
+            oc = self._c0[None, :]
+        dist = np.abs(centres[:, :, None] - oc[:, None, :])
+        coarse = np.maximum(dist - self._rsum_balls, self._gap_balls)
+        return coarse.reshape(k, -1).min(axis=1)
+
+    def refined_min_expr(self, bodies: list[tuple], t: Any) -> Any:
+        """CasADi expression of the smallest per-pair lower bound of :meth:`refine` (or
+        :meth:`refine_segment`) over every pair, for one pose: ``bodies`` per body either
+        ``(x, y)`` (its bounding-circle centre) or ``(ax, ay, bx, by)`` (a capsule link's
+        segment), as CasADi scalars; ``t`` the time [s]. Never above the exact distance. Built
+        with matrix operations (one (B, O) block per body kind), not pair by pair."""
+        import casadi as ca
+
+        n_o = self._n_o
+        if n_o == 0:
+            return ca.inf
+        if self.moving:  # obstacle centres at time t
+            c0, vel = self._c0.tolist(), self._vel.tolist()
+            ox = ca.horzcat(*[c.real + t * w.real for c, w in zip(c0, vel)])
+            oy = ca.horzcat(*[c.imag + t * w.imag for c, w in zip(c0, vel)])
+        else:
+            ox, oy = ca.DM(self._c0.real).T, ca.DM(self._c0.imag).T
+        rsum = np.asarray(self._rsum).reshape(-1, n_o)
+        gap = np.asarray(self._gap).reshape(-1, n_o)
+        balls = np.asarray(self._balls).reshape(-1, n_o)
+        rad_o = np.asarray(self._rad_o).reshape(1, n_o)
+        mins = []
+        for kind in (2, 4):
+            rows = [b for b, g in enumerate(bodies) if len(g) == kind]
+            if not rows:
+                continue
+            k = len(rows)
+            cols = [ca.vertcat(*[bodies[b][c] for b in rows]) for c in range(kind)]
+            OX, OY = ca.repmat(ox, k, 1), ca.repmat(oy, k, 1)
+            if kind == 2:
+                BX, BY = ca.repmat(cols[0], 1, n_o), ca.repmat(cols[1], 1, n_o)
+                dxy = ca.sqrt((BX - OX) ** 2 + (BY - OY) ** 2) - ca.DM(rsum[rows])
+            else:
+                AX, AY = ca.repmat(cols[0], 1, n_o), ca.repmat(cols[1], 1, n_o)
+                EX, EY = ca.repmat(cols[2] - cols[0], 1, n_o), ca.repmat(cols[3] - cols[1], 1, n_o)
+                u = ((OX - AX) * EX + (OY - AY) * EY) / (EX * EX + EY * EY)
+                u = ca.fmin(ca.fmax(u, 0.0), 1.0)
+                dxy = ca.sqrt((OX - AX - u * EX) ** 2 + (OY - AY - u * EY) ** 2) - ca.DM(
+                    np.repeat(rad_o, k, axis=0))
+            g = gap[rows]
+            pos = ca.DM((g > 0.0).astype(float))
+            gd = ca.DM(g)
+            lb = pos * ca.sqrt(ca.fmax(dxy, 0.0) ** 2 + gd * gd) + (1 - pos) * ca.fmax(dxy, gd)
+            mins.append(ca.mmin(lb - ca.DM(balls[rows])))
+        return ca.mmin(ca.vertcat(*mins))
 
     def below(self, dist: np.ndarray, limit: float) -> np.ndarray:
         """Ascending flat indices ``body * O + obstacle`` of the pairs whose coarse bound is below

@@ -31,6 +31,7 @@ normal when the witness points coincide (touching), which FCL's nearest points c
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from typing import Any, Literal
@@ -541,6 +542,131 @@ class World:
                 best = d
         return best
 
+    def body_centres(self, qs: ArrayLike) -> NDArray[np.complex128]:
+        """Bounding-circle centres x + iy of every body (the broad phase's, :attr:`bodies` order)
+        for K configurations at once: ``qs`` (K, 5N) -> (K, B) complex."""
+        Q = np.asarray(qs, dtype=float).reshape(-1, DOF_PER_ROBOT * self._n)
+        x, y, phi = Q[:, 0::5], Q[:, 1::5], Q[:, 2::5]
+        a1 = phi + Q[:, 3::5]
+        a2 = a1 + Q[:, 4::5]
+        c = x + 1j * y
+        e = c + np.asarray(self._l1) * np.exp(1j * a1)
+        p = e + np.asarray(self._l2) * np.exp(1j * a2)
+        per_robot = np.stack([c, 0.5 * (c + e), 0.5 * (e + p)], axis=2).reshape(Q.shape[0], -1)
+        if self.geometry.object is None:
+            return per_robot
+        return np.concatenate([per_robot, p.mean(axis=1, keepdims=True)], axis=1)
+
+    #: Above this many (body, obstacle) pairs :meth:`clearance_bounds` stays in numpy instead of
+    #: compiling one CasADi expression of every pair.
+    COMPILED_BOUND_PAIRS = 4000
+
+    @functools.cached_property
+    def _bounds_fn(self) -> Any:
+        """One compiled evaluation of (obstacle lower bound, cylinder-platform clearance) at one
+        (q, t): ~3 us against ~60 us of small numpy operations for a single pose."""
+        import casadi as ca
+
+        q, t = ca.SX.sym("q", DOF_PER_ROBOT * self._n), ca.SX.sym("t")
+        centres, plat = [], []
+        sx = sy = 0.0
+        for i in range(self._n):
+            x, y, phi, al, be = (q[DOF_PER_ROBOT * i + k] for k in range(DOF_PER_ROBOT))
+            a1, a2 = phi + al, phi + al + be
+            ex, ey = x + self._l1[i] * ca.cos(a1), y + self._l1[i] * ca.sin(a1)
+            px, py = ex + self._l2[i] * ca.cos(a2), ey + self._l2[i] * ca.sin(a2)
+            links = [(x, y, ex, ey), (ex, ey, px, py)]
+            centres.append((x, y))
+            for k, (x0, y0, x1, y1) in enumerate(links):  # capsules: their segment (tighter)
+                seg = self._segment[3 * i + 1 + k] is not None
+                centres.append((x0, y0, x1, y1) if seg else (0.5 * (x0 + x1), 0.5 * (y0 + y1)))
+            sx, sy = sx + px, sy + py
+        if self.geometry.object is not None:
+            centres.append((sx / self._n, sy / self._n))
+        for (u, v, _, _), cyl in zip(self._platform_pairs, self._platform_cyl):
+            if cyl is not None and self.platform_pairs:
+                (xu, yu), (xv, yv) = centres[3 * u], centres[3 * v]
+                d = ca.sqrt((xu - xv) ** 2 + (yu - yv) ** 2) - cyl[0] - cyl[1]
+                plat.append(ca.fmax(d, cyl[2]))
+        lb = self.bounds.refined_min_expr(centres, t) - _SLACK
+        pp = ca.mmin(ca.vertcat(*plat)) if plat else ca.inf
+        return ca.Function("clearance_bounds", [q, t], [ca.vertcat(lb, pp)])
+
+    def _bounds_block(self, k: int) -> Any:
+        """:attr:`_bounds_fn` mapped over k poses: (5N, k) configurations, (k,) times -> (2, k)."""
+        from ..team import NumericFunction
+
+        cache = self.__dict__.setdefault("_bounds_blocks", {})
+        fn = cache.get(k)
+        if fn is None:
+            if len(cache) >= 8:
+                cache.clear()
+            fn = cache[k] = NumericFunction(self._bounds_fn.map(k))
+        return fn
+
+    def clearance_bounds(self, qs: ArrayLike, times: ArrayLike | float = 0.0) -> tuple[FloatArray, FloatArray]:
+        """(lower bounds of the body-obstacle clearance, exact platform clearances) of K poses:
+        for small worlds compiled per pose with the refined per-pair bound of the broad phase
+        (segments for capsule links: exact for a capsule against a cylinder), else the
+        vectorised :meth:`obstacle_clearance_bounds` and :meth:`platform_clearances`. The
+        per-step query of the simulator's ``"minimum"`` clearance mode."""
+        Q = np.asarray(qs, dtype=float).reshape(-1, DOF_PER_ROBOT * self._n)
+        ts = np.broadcast_to(np.asarray(times, dtype=float), (Q.shape[0],))
+        if len(self.bodies) * self._n_obs > self.COMPILED_BOUND_PAIRS:
+            return self.obstacle_clearance_bounds(Q, ts), self.platform_clearances(Q)
+        out = self._bounds_block(Q.shape[0])(Q.T, ts).reshape(2, -1)  # (2, K)
+        lb, plat = out[0].copy(), out[1].copy()
+        if self.platform_pairs and any(c is None for c in self._platform_cyl):
+            plat = np.minimum(plat, self.platform_clearances(Q, cylinders=False))
+        return lb, plat
+
+    def obstacle_clearance_bounds(self, qs: ArrayLike, times: ArrayLike | float = 0.0) -> FloatArray:
+        """(K,) lower bounds [m] of the smallest body-obstacle clearance at K configurations ``qs``
+        (K, 5N) and times ``times`` (K,) [s], all at once in numpy (bounding circles and height
+        intervals, the broad phase's bound). Never above the exact value
+        (:meth:`min_clearance_obstacles`), typically below it by up to a body's bounding radius:
+        a pose whose bound is above some level cannot come closer, so callers evaluate the exact
+        clearance only where it matters (``inf`` without obstacles)."""
+        Q = np.asarray(qs, dtype=float).reshape(-1, DOF_PER_ROBOT * self._n)
+        ts = np.broadcast_to(np.asarray(times, dtype=float), (Q.shape[0],))
+        return self.bounds.coarse_min(self.body_centres(Q), ts) - _SLACK
+
+    def platform_clearances(self, qs: ArrayLike, cylinders: bool = True,
+                            robot: int | None = None) -> FloatArray:
+        """(K,) exact smallest platform-pair distance [m] at K configurations ``qs`` (K, 5N), the
+        platform part of :meth:`min_clearance` (``inf`` without platform pairs). Cylinder pairs
+        are evaluated for all K at once in closed form (left out with ``cylinders=False``); other
+        pairs pose by pose; with ``robot`` only the pairs of that robot."""
+        Q = np.asarray(qs, dtype=float).reshape(-1, DOF_PER_ROBOT * self._n)
+        out = np.full(Q.shape[0], np.inf)
+        if not (self.platform_pairs and self._platform_pairs):
+            return out
+        pairs = [(pair, c) for pair, c in zip(self._platform_pairs, self._platform_cyl)
+                 if robot is None or robot in pair[:2]]
+        cyl = [(u, v, c) for (u, v, _, _), c in pairs if c is not None and cylinders]
+        if cyl:
+            c = Q[:, 0::5] + 1j * Q[:, 1::5]
+            iu, iv = [u for u, _, _ in cyl], [v for _, v, _ in cyl]
+            rsum = np.array([a + b for _, _, (a, b, _) in cyl])
+            floor = np.array([h for _, _, (_, _, h) in cyl])
+            d = np.maximum(np.abs(c[:, iu] - c[:, iv]) - rsum, floor)
+            out = d.min(axis=1)
+        others = [pair for pair, c in pairs if c is None]
+        if others:  # some box platforms: exact, pose by pose
+            for k, q in enumerate(Q):
+                kin = self._kinematics(q)
+                for u, v, bu, bv in others:
+                    if self._platform_bound(kin, u, v, bu, bv) < out[k]:
+                        d = prism_distance(*self._body_prism(bu, kin), *self._body_prism(bv, kin))[0]
+                        out[k] = min(out[k], d)
+        return out
+
+    def min_clearance_obstacles(self, q: ArrayLike, t: float = 0.0) -> float:
+        """Smallest body-obstacle signed distance [m] at ``q``, time ``t`` [s] (inf without
+        obstacles): :meth:`min_clearance` without the platform pairs."""
+        kin, cen = self._pose(self._check_q(q))
+        return self._min_obstacle(kin, cen, self._check_t(t), _INF)
+
     def min_clearance_z(self, z: ArrayLike, model: Any, t: float = 0.0) -> float:
         """:meth:`min_clearance` at q = model.q_from_z(z) (a
         :class:`~npd_mpc.reduced.ReducedModel`) [m]."""
@@ -577,6 +703,7 @@ class World:
         times: ArrayLike | None = None,
         t0: float = 0.0,
         bodies: ArrayLike | None = None,
+        cutoff: float = _INF,
     ) -> FloatArray:
         """Exact minimum signed distance [m] of every body to every obstacle while the formation at
         ``q`` translates rigidly along a polyline, shape (B, O) (rows in :attr:`bodies` order).
@@ -600,6 +727,11 @@ class World:
             Time [s] at which the obstacles are taken (``times`` are relative to it).
         bodies:
             Optional boolean mask (B,): only those rows are computed, the others are ``inf``.
+        cutoff:
+            Pairs whose bounding capsules (body circle swept along the motion, obstacle circle)
+            stay at least ``cutoff`` [m] apart get that lower bound (>= ``cutoff``) instead of
+            the exact value, so ``result >= cutoff`` tests are unchanged and far pairs cost
+            nothing. Default: every pair exact.
 
         Exact where the body stays clear; if some pose penetrates, the value is negative (the
         penetration of the swept set, at least as deep as any single pose's). Platform pairs are
@@ -632,21 +764,31 @@ class World:
         obstacles = self._obstacle_shapes(t0)
         out = np.full((n_b, len(obstacles)), np.inf)
         rows = np.flatnonzero(mask).tolist()
-        swept: dict[tuple[float, float], list[list]] = {}  # per obstacle velocity: swept cores
+        circles = bounds(shapes) if cutoff < _INF else []
+        obs_circles = bounds(obstacles) if cutoff < _INF else []
+        swept: dict[tuple[float, float], tuple[list, dict]] = {}  # per obstacle velocity
         for k, (core_b, rb, b0, b1, sb) in enumerate(obstacles):
             vel = self.obstacles[k].velocity
-            cores = swept.get(vel)
-            if cores is None:
+            entry = swept.get(vel)
+            if entry is None:
                 rel = (disp - np.outer(ts, vel)).tolist()  # translation relative to the obstacle
                 segs = list(zip(rel[:-1], rel[1:])) or [(rel[0], rel[0])]
-                cores = swept[vel] = [
-                    [swept_core(shapes[b][0], x0, y0, x1, y1) for (x0, y0), (x1, y1) in segs]
-                    for b in range(n_b)
-                ]
+                entry = swept[vel] = (segs, {})
+            segs, cores = entry
             for b in rows:
                 _, ra, a0, a1, sa = shapes[b]
+                if circles:  # bounding capsule of the motion vs the obstacle's circle
+                    lb = min(_capsule_bound(circles[b], obs_circles[k], x0, y0, x1, y1)
+                             for (x0, y0), (x1, y1) in segs)
+                    if lb >= cutoff:
+                        out[b, k] = lb
+                        continue
+                body_cores = cores.get(b)
+                if body_cores is None:
+                    body_cores = cores[b] = [swept_core(shapes[b][0], x0, y0, x1, y1)
+                                             for (x0, y0), (x1, y1) in segs]
                 best = _INF
-                for core in cores[b]:
+                for core in body_cores:
                     d = prism_distance(core, ra, a0, a1, sa, core_b, rb, b0, b1, sb)[0]
                     if d < best:
                         best = d
@@ -705,3 +847,18 @@ class World:
             )
             best = min(best, s)
         return best if best <= horizon else math.inf
+
+
+def _capsule_bound(a: tuple, b: tuple, x0: float, y0: float, x1: float, y1: float) -> float:
+    """Lower bound [m] of the distance between bounding volume ``a`` (cx, cy, R, z0, z1, s3 of
+    :func:`~.bounds.bounds`) translated along the segment (x0, y0) -> (x1, y1) and ``b``."""
+    ax, ay = a[0] + x0, a[1] + y0
+    ex, ey = x1 - x0, y1 - y0
+    ee = ex * ex + ey * ey
+    u = ((b[0] - ax) * ex + (b[1] - ay) * ey) / ee if ee > 0.0 else 0.0
+    u = 0.0 if u < 0.0 else (1.0 if u > 1.0 else u)
+    dxy = math.hypot(b[0] - ax - u * ex, b[1] - ay - u * ey) - a[2] - b[2]
+    g = max(b[3] - a[4], a[3] - b[4])
+    if dxy > 0.0 and g > 0.0:
+        return math.hypot(dxy, g) - a[5] - b[5]
+    return max(dxy, g) - a[5] - b[5]

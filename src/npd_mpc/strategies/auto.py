@@ -5,14 +5,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from ..errors import InfeasibleError
 from ..feasibility import FeasibilityReport, feasibility_test
 from ..geometry import World
 from ..simulate import Controller
 from ..team import FloatArray, Team
 from .offset import OffsetController
 from .potential import PotentialController
-from .reconfiguration import ReconfigurationController, plan_reconfiguration
+from .reconfiguration import ReconfigurationController
 
 
 class AutoController(Controller):
@@ -35,14 +34,10 @@ class AutoController(Controller):
         """Test feasibility from ``q0`` and build the chosen controller."""
         s = self.s
         params = {k: getattr(s, k) for k in ("gamma", "eps1", "eps2", "mu", "margin")}
-        plan = None
-        try:
-            plan = plan_reconfiguration(self.team, q0, self.world, self.velocity, self.duration,
-                                        margin=s.margin, mu=s.mu, t0=t0)
-        except InfeasibleError:
-            plan = None
+        # the test plans the reconfiguration itself (and reports why when none is admissible)
         self.report = feasibility_test(self.team, q0, self.world, self.velocity, params,
-                                       duration=self.duration, plan=plan)
+                                       duration=self.duration, t0=t0)
+        plan = self.report.plan
         if plan is not None and self.report.feasible:
             self.choice = "reconfiguration"
             self.inner = ReconfigurationController(

@@ -125,17 +125,18 @@ def set_arm(team: Team, q: FloatArray, i: int, alpha: float, theta: float) -> Fl
 
 def swept_clearances(
     world: World, q: ArrayLike, velocity: ArrayLike, duration: float, t0: float = 0.0,
-    bodies: ArrayLike | None = None,
+    bodies: ArrayLike | None = None, cutoff: float = math.inf,
 ) -> FloatArray:
     """Minimum signed distance [m] of every body (rows, ``world.bodies`` order) to every obstacle
     (columns) while the formation at ``q`` translates rigidly with ``velocity`` [m/s] for
     ``duration`` [s] from time ``t0`` (obstacles move with their own velocities). Shape (B, O);
     with a boolean mask ``bodies`` (B,) only those rows are computed (the others are inf).
     Exact where the body stays clear; if some pose penetrates, the value is negative (the
-    penetration of the swept set, deeper than any single pose's)."""
+    penetration of the swept set, deeper than any single pose's). Pairs certainly farther than
+    ``cutoff`` [m] get a lower bound >= ``cutoff`` instead (cheap; ``>= cutoff`` tests unchanged)."""
     v = np.asarray(velocity, dtype=float)
-    return swept_path_clearances(world, q, np.array([[0.0, 0.0], v * duration]),
-                                 np.array([0.0, duration]), t0, bodies)
+    return world.swept_clearances(q, np.array([[0.0, 0.0], v * duration]),
+                                  np.array([0.0, duration]), t0, bodies, cutoff)
 
 
 def swept_path_clearances(
@@ -154,10 +155,7 @@ def body_robot(world: World) -> FloatArray:
     return np.array([i for _, i in world.bodies], dtype=int)
 
 
-def platform_pair_clearance(world: World, q: ArrayLike, robot: int | None = None) -> float:
-    """Smallest platform-platform distance [m] at q (only pairs involving ``robot`` if given)."""
-    c = world.clearances(q)
-    mask = c.is_robot_pair
-    if robot is not None:
-        mask = mask & ((c.robot == robot) | (c.other == robot))
-    return float(c.distance[mask].min()) if np.any(mask) else math.inf
+def platform_pair_clearance(world: World, qs: ArrayLike, robot: int | None = None) -> float:
+    """Smallest platform-platform distance [m] at q, or over several configurations qs (K, 5N)
+    (only pairs involving ``robot`` if given; inf if there are none)."""
+    return float(world.platform_clearances(qs, robot=robot).min())

@@ -16,9 +16,10 @@ from numpy.typing import ArrayLike
 
 from ..errors import InfeasibleError
 from ..geometry import World
+from ..geometry.sweep import LateralSweep
 from ..simulate import Controller, simulate
 from ..team import DOF_PER_ROBOT, FloatArray, Team
-from .base import TravelFrame, ee_points, settled_configuration, swept_clearances
+from .base import TravelFrame, ee_points, settled_configuration
 
 _OFFSET_STEP = 0.01  # [m] resolution of the lateral-offset search
 _ROLLOUT_DT = 0.05  # [s] step of the closed-loop check of a candidate offset
@@ -32,51 +33,105 @@ def shifted(team: Team, q: FloatArray, delta: FloatArray) -> FloatArray:
     return qq
 
 
+class _SideScan:
+    """Which lateral offsets ``sign * j * step`` (j = 0..n) pass the rigid sweep, found without
+    testing every j: per (body, obstacle) pair the blocked offsets form one interval (the swept
+    distance is convex in the shift, :mod:`npd_mpc.geometry.sweep`), inside a window known in
+    closed form; a blocked j jumps to the end of its pair's interval by bisection. Gives exactly
+    the j a test of every grid point would pass."""
+
+    def __init__(self, sweep: LateralSweep, sign: float, steps: FloatArray, margin: float) -> None:
+        self.sweep, self.sign, self.margin = sweep, sign, margin
+        self.s = np.concatenate([[0.0], steps])  # offset magnitude of grid index j [m]
+        self.n = len(steps)
+        h = float(steps[0]) if len(steps) else _OFFSET_STEP
+        self.active: list[tuple[int, int, int]] = []  # (pair, first j, last j) that may block
+        for p in range(len(sweep.pairs)):
+            win = sweep.window(p, margin)
+            if win is None:
+                continue
+            lo, hi = sorted((sign * win[0], sign * win[1]))  # in terms of the magnitude
+            j0, j1 = max(0, math.floor(lo / h) - 1), min(self.n, math.ceil(hi / h) + 1)
+            if j0 <= j1:
+                self.active.append((p, j0, j1))
+        self._cache: dict[tuple[int, int], bool] = {}
+
+    def _blocks(self, p: int, j: int) -> bool:
+        key = (p, j)
+        hit = self._cache.get(key)
+        if hit is None:
+            hit = self._cache[key] = self.sweep.distance(p, self.sign * self.s[j]) < self.margin
+        return hit
+
+    def next_clear(self, j: int, stride: int = 1) -> int | None:
+        """Smallest j' >= j (a multiple of ``stride``) whose offset passes, None beyond the grid."""
+        while j <= self.n:
+            if j % stride:
+                j += stride - j % stride
+                continue
+            blocker = next(((p, j1) for p, j0, j1 in self.active
+                            if j0 <= j <= j1 and self._blocks(p, j)), None)
+            if blocker is None:
+                return j
+            p, j1 = blocker
+            lo, hi = j, j1 + 1  # blocked at lo; certainly clear at hi (outside the window)
+            while hi - lo > 1:
+                mid = (lo + hi) // 2
+                if self._blocks(p, mid):
+                    lo = mid
+                else:
+                    hi = mid
+            j = hi
+        return None
+
+
 def plan_offset(team: Team, q0: ArrayLike, world: World, velocity: ArrayLike, duration: float, *,
                 margin: float = 0.05, side: str = "auto", max_offset: float = 10.0,
                 k: float = 1.0, t0: float = 0.0) -> float:
-    """Smallest lateral offset [m] (positive = left of the travel direction) that clears every
-    obstacle by ``margin``: candidates must pass the rigid sweep of the formation at that offset
-    (cheap) and then a closed-loop rollout of :class:`OffsetController` (full model, 50 ms steps;
-    the platforms trail their end-effectors while the formation moves sideways). Raises
-    :class:`InfeasibleError` if none within ``max_offset``."""
+    """Smallest lateral offset [m] (positive = left of the travel direction, on a 1 cm grid) that
+    clears every obstacle by ``margin``: candidates must pass the rigid sweep of the formation at
+    that offset (exact, :class:`~npd_mpc.geometry.sweep.LateralSweep`) and then a closed-loop
+    rollout of :class:`OffsetController` (full model, 50 ms steps; the platforms trail their
+    end-effectors while the formation moves sideways). After a failed rollout only every 5th cm
+    is rolled out. Raises :class:`InfeasibleError` if none within ``max_offset``."""
     frame = TravelFrame.of(velocity)
     v = frame.speed * frame.d
     q = settled_configuration(team, q0, frame.theta)
     if not world.obstacles:
         return 0.0
-    robots = np.array([i >= -1 for _, i in world.bodies])  # every body, the object included
-
-    def swept_ok(off: float) -> bool:
-        sw = swept_clearances(world, shifted(team, q, off * frame.n), v, duration, t0)
-        return bool(sw[robots].min() >= margin)
+    sweep = LateralSweep(world, q, v, duration, frame.n, t0)  # every body, the object included
+    steps = np.arange(_OFFSET_STEP, max_offset + 1e-12, _OFFSET_STEP)
+    signs = {"left": (1.0,), "right": (-1.0,), "auto": (1.0, -1.0)}[side]
+    scans = [_SideScan(sweep, sign, steps, margin) for sign in signs]
+    if scans[0].next_clear(0) == 0:
+        return 0.0
 
     def rollout_ok(off: float) -> bool:
         # the platforms trail their end-effectors while the formation moves sideways, so check
         # the actual closed-loop motion (full model, coarse steps) rather than a rigid sweep
         ctrl = OffsetController(team, None, v, duration, k=k, offset=off)
         res = simulate(team, q0, ctrl, duration, dt=_ROLLOUT_DT, control_period=_ROLLOUT_DT,
-                       world=world, t0=t0, stop_on_collision=True)
-        return bool(res.completed and res.clearance is not None
-                    and res.clearance.min() >= margin)
+                       world=world, t0=t0, stop_on_collision=True, stop_clearance=margin,
+                       clearance="minimum")
+        return bool(res.completed and res.min_clearance >= margin)
 
-    def clear(off: float) -> bool:
-        return swept_ok(off) and (off == 0.0 or rollout_ok(off))
-
-    if clear(0.0):
-        return 0.0
-    steps = np.arange(_OFFSET_STEP, max_offset + 1e-12, _OFFSET_STEP)
-    signs = {"left": (1.0,), "right": (-1.0,), "auto": (1.0, -1.0)}[side]
-    candidates = sorted(((s, sign) for s in steps for sign in signs), key=lambda c: c[0])
+    # candidates in order of magnitude, left before right at equal magnitude
+    nxt = [scan.next_clear(1) for scan in scans]
     rollouts = 0
-    for s, sign in candidates:
-        if not swept_ok(sign * s):
+    while True:
+        live = [(j, order) for order, j in enumerate(nxt) if j is not None]
+        if not live:
+            break
+        j, order = min(live)
+        stride = 5 if rollouts else 1
+        if j % stride:  # after a failed rollout, try every 5 cm
+            nxt[order] = scans[order].next_clear(j, stride)
             continue
-        if rollouts and round(s / _OFFSET_STEP) % 5:  # after a failed rollout, try every 5 cm
-            continue
-        if rollout_ok(sign * s):
-            return float(sign * s)
+        off = float(signs[order] * steps[j - 1])
+        if rollout_ok(off):
+            return off
         rollouts += 1
+        nxt[order] = scans[order].next_clear(j + 1, 5)
     raise InfeasibleError(
         f"no lateral offset within {max_offset} m ({side} side) lets the formation pass every "
         f"obstacle with margin {margin} m; raise max_offset or the gain k (={k} 1/s), or try "

@@ -67,8 +67,9 @@ class ReconfigurationPlan:
 
 
 def _robot_sweep(world: World, q: FloatArray, velocity: FloatArray, duration: float, t0: float,
-                 owners: FloatArray, i: int) -> float:
-    sw = swept_clearances(world, q, velocity, duration, t0, bodies=owners == i)
+                 owners: FloatArray, i: int, cutoff: float = math.inf) -> float:
+    """Smallest swept clearance [m] of robot i's bodies (a bound >= ``cutoff`` if above it)."""
+    sw = swept_clearances(world, q, velocity, duration, t0, bodies=owners == i, cutoff=cutoff)
     rows = sw[owners == i]
     return float(rows.min()) if rows.size else math.inf
 
@@ -94,7 +95,7 @@ def plan_reconfiguration(
     v = frame.speed * frame.d
     q = settled_configuration(team, q0, frame.theta)
     owners = body_robot(world)
-    sweep = swept_clearances(world, q, v, duration, t0)
+    sweep = swept_clearances(world, q, v, duration, t0, cutoff=margin)  # only < margin matters
     if not sweep.size:
         n = team.n_robots
         nan = np.full(n, np.nan)
@@ -131,15 +132,11 @@ def plan_reconfiguration(
             a = circle.alpha_of_y(float(y))
             a += 2 * math.pi * round((alpha0 - a) / (2 * math.pi))  # shortest way round
             qc = set_arm(team, q, i, a, frame.theta)
-            if _robot_sweep(world, qc, v, duration, t0, owners, i) < margin:
+            if _robot_sweep(world, qc, v, duration, t0, owners, i, cutoff=margin) < margin:
                 continue
-            ok = True
-            for s in np.linspace(0.0, 1.0, _PATH_SAMPLES + 1)[1:]:
-                qs = set_arm(team, q, i, alpha0 + s * (a - alpha0), frame.theta)
-                if platform_pair_clearance(world, qs, i) < margin:
-                    ok = False
-                    break
-            if ok:
+            path = [set_arm(team, q, i, alpha0 + s * (a - alpha0), frame.theta)
+                    for s in np.linspace(0.0, 1.0, _PATH_SAMPLES + 1)[1:]]
+            if platform_pair_clearance(world, np.array(path), i) >= margin:
                 chosen = (float(y), a, qc)
                 break
         if chosen is None:
