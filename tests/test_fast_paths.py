@@ -17,7 +17,7 @@ from npd_mpc.geometry.sweep import LateralSweep
 from npd_mpc.scenario import scenario_from_dict
 from npd_mpc.strategies import build_controller
 from npd_mpc.strategies.base import TravelFrame, settled_configuration
-from npd_mpc.strategies.offset import _OFFSET_STEP, OffsetController, plan_offset
+from npd_mpc.strategies.offset import _OFFSET_STEP, OffsetController, OffsetRollout, plan_offset
 from tests.test_geometry import mixed_geometry, random_obstacles, random_q
 
 
@@ -250,3 +250,24 @@ def test_offset_jump_search_matches_the_grid() -> None:
         assert got == _plan_offset_by_grid(*args, max_offset=4.0)
         checked += got is not None and got != 0.0
     assert checked >= 3
+
+
+def test_compiled_offset_rollout_matches_the_simulator() -> None:
+    """OffsetRollout.clears equals simulate(OffsetController) + margin check, offset by offset,
+    for passing and failing offsets (platform pairs, obstacles, moving obstacles)."""
+    verdicts = []
+    for sc in _scenarios(8, seed=4):
+        team = sc.build_team()
+        world = sc.build_world(team)
+        frame = TravelFrame.of(sc.command_velocity())
+        v = frame.speed * frame.d
+        q0 = sc.q0_array()
+        rollout = OffsetRollout(team, world, v, sc.duration)
+        for off in (-2.5, -0.8, 0.0, 0.6, 1.9, 4.0):
+            ctrl = OffsetController(team, None, v, sc.duration, offset=off)
+            res = simulate(team, q0, ctrl, sc.duration, dt=0.05, control_period=0.05,
+                           world=world, stop_on_collision=True)
+            want = bool(res.completed and res.min_clearance >= 0.05)
+            assert rollout.clears(q0, off, 0.05) == want, (sc.name, off)
+            verdicts.append(want)
+    assert any(verdicts) and not all(verdicts)

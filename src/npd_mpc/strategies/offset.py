@@ -11,14 +11,15 @@ from __future__ import annotations
 import math
 from typing import Any
 
+import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
 from ..errors import InfeasibleError
 from ..geometry import World
 from ..geometry.sweep import LateralSweep
-from ..simulate import Controller, simulate
-from ..team import DOF_PER_ROBOT, FloatArray, Team
+from ..simulate import Controller
+from ..team import DOF_PER_ROBOT, FloatArray, NumericFunction, Team
 from .base import TravelFrame, ee_points, settled_configuration
 
 _OFFSET_STEP = 0.01  # [m] resolution of the lateral-offset search
@@ -31,6 +32,67 @@ def shifted(team: Team, q: FloatArray, delta: FloatArray) -> FloatArray:
     for i in range(team.n_robots):
         qq[DOF_PER_ROBOT * i : DOF_PER_ROBOT * i + 2] += delta
     return qq
+
+
+class OffsetRollout:
+    """Closed-loop rollouts of :class:`OffsetController` (no world in the loop: the law only
+    needs q) with the full model, RK4 steps of ``dt`` = control period, checked against
+    ``world``: the same run as :func:`~npd_mpc.simulate.simulate` with ``stop_on_collision``,
+    but the controller and plant compiled together into one CasADi evaluation per ``chunk``
+    steps, and the clearance checked exactly only where its compiled bound is below the margin.
+    """
+
+    def __init__(self, team: Team, world: World, velocity: ArrayLike, duration: float, *,
+                 k: float = 1.0, t0: float = 0.0, dt: float = _ROLLOUT_DT, chunk: int = 20,
+                 x_tol: float = 1e-3) -> None:
+        self.team, self.world, self.k, self.t0, self.dt = team, world, float(k), float(t0), dt
+        self.frame = TravelFrame.of(velocity)
+        self.n_steps = int(math.ceil(duration / dt - 1e-9))
+        self.chunk, self.x_tol = chunk, x_tol
+        self._fns: dict[int, NumericFunction] = {}
+
+    def _fn(self, m: int) -> NumericFunction:
+        fn = self._fns.get(m)
+        if fn is None:
+            team, dt, fr, sym = self.team, self.dt, self.frame, self.team.sym
+            q, y = ca.SX.sym("q", team.n_q), ca.SX.sym("y")
+            pc = ca.sum2(sym.ee_positions(q)) / team.n_robots
+            lat = -self.k * (ca.dot(ca.DM(fr.n), pc) - y)
+            u = ca.vertcat(fr.speed * ca.DM(fr.d) + lat * ca.DM(fr.n), ca.DM.zeros(2 * team.n_robots))
+            k1 = sym.qdot_locked(q, u)
+            k2 = sym.qdot_locked(q + 0.5 * dt * k1, u)
+            k3 = sym.qdot_locked(q + 0.5 * dt * k2, u)
+            k4 = sym.qdot_locked(q + dt * k3, u)
+            qn = q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            step = ca.Function("offset_step", [q, y], [qn, sym.arm_body(qn)[0, :].T])
+            qm, ym = ca.MX.sym("q", team.n_q), ca.MX.sym("y")
+            outs = step.mapaccum("offset_rollout", m)(qm, ca.repmat(ym, 1, m))
+            fn = self._fns[m] = NumericFunction(ca.Function("offset_chunk", [qm, ym], outs))
+        return fn
+
+    def clears(self, q0: FloatArray, offset: float, margin: float) -> bool:
+        """True if the rollout to ``offset`` [m] from ``q0`` runs to the end with every clearance
+        (platform pairs included) >= ``margin`` [m] and no singularity."""
+        w, n_q = self.world, self.team.n_q
+        if w.min_clearance(q0, self.t0) < margin:
+            return False
+        y = float(self.frame.lateral(ee_points(self.team, q0).mean(axis=0))) + offset
+        q, done = q0, 0
+        while done < self.n_steps:
+            m = min(self.chunk, self.n_steps - done)
+            qs, xs = self._fn(m).call_all(q, y)
+            qs, xs = qs.reshape(n_q, m).T, xs.reshape(self.team.n_robots, m).T
+            if not np.isfinite(qs).all() or (np.abs(xs) < self.x_tol).any():
+                return False  # stops the run: never "completed"
+            ts = self.t0 + self.dt * np.arange(done + 1, done + m + 1)
+            lb, plat = w.clearance_bounds(qs, ts)
+            if (plat < margin).any():
+                return False
+            for j in np.flatnonzero(lb < margin).tolist():
+                if w.min_clearance_obstacles(qs[j], float(ts[j])) < margin:
+                    return False
+            q, done = qs[-1].copy(), done + m
+        return True
 
 
 class _SideScan:
@@ -106,14 +168,13 @@ def plan_offset(team: Team, q0: ArrayLike, world: World, velocity: ArrayLike, du
     if scans[0].next_clear(0) == 0:
         return 0.0
 
+    # the platforms trail their end-effectors while the formation moves sideways, so check the
+    # actual closed-loop motion (full model, coarse steps) rather than a rigid sweep
+    rollout = OffsetRollout(team, world, v, duration, k=k, t0=t0)
+    qq = team.check_q(q0)
+
     def rollout_ok(off: float) -> bool:
-        # the platforms trail their end-effectors while the formation moves sideways, so check
-        # the actual closed-loop motion (full model, coarse steps) rather than a rigid sweep
-        ctrl = OffsetController(team, None, v, duration, k=k, offset=off)
-        res = simulate(team, q0, ctrl, duration, dt=_ROLLOUT_DT, control_period=_ROLLOUT_DT,
-                       world=world, t0=t0, stop_on_collision=True, stop_clearance=margin,
-                       clearance="minimum")
-        return bool(res.completed and res.min_clearance >= margin)
+        return rollout.clears(qq, off, margin)
 
     # candidates in order of magnitude, left before right at equal magnitude
     nxt = [scan.next_clear(1) for scan in scans]
