@@ -271,3 +271,17 @@ def test_compiled_offset_rollout_matches_the_simulator() -> None:
             assert rollout.clears(q0, off, 0.05) == want, (sc.name, off)
             verdicts.append(want)
     assert any(verdicts) and not all(verdicts)
+
+
+def test_clearances_without_platform_pairs_is_the_obstacle_part() -> None:
+    rng = np.random.default_rng(17)
+    team = Team([(1.0, 0.8)] * 3)
+    world = World(team, mixed_geometry(3), random_obstacles(rng, 10))
+    for _ in range(20):
+        q = random_q(rng, 3)
+        full = world.clearances(q, 0.0, cutoff=1.0, gradients=True)
+        part = world.clearances(q, 0.0, cutoff=1.0, gradients=True, platform_pairs=False)
+        keep = ~full.is_robot_pair
+        assert not part.is_robot_pair.any()
+        np.testing.assert_array_equal(part.distance, full.distance[keep])
+        np.testing.assert_array_equal(part.grad_q, full.grad_q[keep])

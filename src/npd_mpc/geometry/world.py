@@ -368,13 +368,15 @@ class World:
         t: float = 0.0,
         cutoff: float | None = None,
         gradients: bool = False,
+        platform_pairs: bool | None = None,
     ) -> Clearances:
         """Signed distances of every body-obstacle pair and every platform pair at q, time t [s].
 
         With ``cutoff`` [m], only pairs with distance < cutoff are returned (the broad phase skips
         far pairs). ``gradients=True`` fills ``grad_q`` (P, 5N): d(distance)/dq = n^T (J_body -
         J_other) at the witness points. Rows: body-obstacle pairs ordered by (body, obstacle),
-        then platform pairs ordered by (robot, other).
+        then platform pairs ordered by (robot, other); ``platform_pairs=False`` leaves those out
+        (default: the world's :attr:`platform_pairs`).
         """
         qq = self._check_q(q)
         t = self._check_t(t)
@@ -400,7 +402,7 @@ class World:
                 if d < limit or limit == _INF:
                     kind, i = bodies[b]
                     rows.append((d, kind, i, o, False, pa, pb, n, b, -1))
-        if self.platform_pairs:
+        if self.platform_pairs and platform_pairs is not False:
             for u, v, bu, bv in self._platform_pairs:
                 if limit != _INF and self._platform_bound(kin, u, v, bu, bv) >= limit + _SLACK:
                     continue

@@ -59,8 +59,9 @@ class PotentialController(Controller):
         """psi(q) and its gradient g along (u_x, u_y) at time t."""
         if self.world is None or not self.world.obstacles:
             return 0.0, np.zeros(2)
-        c = self.world.clearances(q, t, cutoff=self.influence, gradients=True)
-        keep = ~c.is_robot_pair & (np.hypot(c.normal[:, 0], c.normal[:, 1]) > _HORIZONTAL)
+        c = self.world.clearances(q, t, cutoff=self.influence, gradients=True,
+                                  platform_pairs=False)
+        keep = np.hypot(c.normal[:, 0], c.normal[:, 1]) > _HORIZONTAL
         if not np.any(keep):
             return 0.0, np.zeros(2)
         f, fp = potential_terms(c.distance[keep], self.margin, self.influence, self.gain)
