@@ -163,6 +163,15 @@ class SimulationResult:
 ClearanceMode = Literal["every_step", "minimum"]
 
 
+def rk4_expr(qdot: ca.Function, q: ca.SX, u: ca.SX, dt: float) -> ca.SX:
+    """One RK4 step of q' = qdot(q, u) with u held, as a CasADi expression (the plant's step)."""
+    k1 = qdot(q, u)
+    k2 = qdot(q + 0.5 * dt * k1, u)
+    k3 = qdot(q + 0.5 * dt * k2, u)
+    k4 = qdot(q + dt * k3, u)
+    return q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
 #: Compiled plant blocks per (team, dt, steps): a team's rollouts and runs share them (a Team is
 #: equal to another with the same link lengths). One process evaluates them at a time.
 _BLOCKS: dict[tuple[Team, float, int], NumericFunction] = {}
@@ -189,11 +198,7 @@ class _Plant:
             q = ca.SX.sym("q", team.n_q)
             u = ca.SX.sym("u", team.n_u)
             hd = ca.SX.sym("hd", self.hd.size)
-            k1 = sym.qdot_locked(q, u)
-            k2 = sym.qdot_locked(q + 0.5 * dt * k1, u)
-            k3 = sym.qdot_locked(q + 0.5 * dt * k2, u)
-            k4 = sym.qdot_locked(q + dt * k3, u)
-            qn = q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            qn = rk4_expr(sym.qdot_locked, q, u, dt)
             step = ca.Function("rk4_step", [q, u, hd],
                                [qn, ca.norm_2(sym.grasp_map(qn) - hd), sym.arm_body(qn)[0, :].T])
             qm, um, hm = (ca.MX.sym(n, v.sparsity()) for n, v in (("q", q), ("u", u), ("hd", hd)))

@@ -18,7 +18,7 @@ from numpy.typing import ArrayLike
 from ..errors import InfeasibleError
 from ..geometry import World
 from ..geometry.sweep import LateralSweep
-from ..simulate import Controller
+from ..simulate import Controller, rk4_expr
 from ..team import DOF_PER_ROBOT, FloatArray, NumericFunction, Team
 from .base import TravelFrame, ee_points, settled_configuration
 
@@ -59,11 +59,7 @@ class OffsetRollout:
             pc = ca.sum2(sym.ee_positions(q)) / team.n_robots
             lat = -self.k * (ca.dot(ca.DM(fr.n), pc) - y)
             u = ca.vertcat(fr.speed * ca.DM(fr.d) + lat * ca.DM(fr.n), ca.DM.zeros(2 * team.n_robots))
-            k1 = sym.qdot_locked(q, u)
-            k2 = sym.qdot_locked(q + 0.5 * dt * k1, u)
-            k3 = sym.qdot_locked(q + 0.5 * dt * k2, u)
-            k4 = sym.qdot_locked(q + dt * k3, u)
-            qn = q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            qn = rk4_expr(sym.qdot_locked, q, u, dt)
             step = ca.Function("offset_step", [q, y], [qn, sym.arm_body(qn)[0, :].T])
             qm, ym = ca.MX.sym("q", team.n_q), ca.MX.sym("y")
             outs = step.mapaccum("offset_rollout", m)(qm, ca.repmat(ym, 1, m))
