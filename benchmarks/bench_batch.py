@@ -2,7 +2,7 @@
 cluster of 2 workers (issue #6). Prints the machine; writes nothing into the repository.
 
     .venv/bin/python benchmarks/bench_batch.py                      # defaults below
-    .venv/bin/python benchmarks/bench_batch.py --strategies auto,mpc-osqp --runs 8 --duration 20
+    .venv/bin/python benchmarks/bench_batch.py --strategies auto,mpc-osqp --runs 40 --mpc-runs 8
 
 For each (mode, strategy) a fresh batch of ``--runs`` scenarios (all families, round-robin, every
 scenario's duration set to ``--duration`` s) runs into a temporary directory. Reported:
@@ -49,8 +49,10 @@ def bench(strategy: str, runs: int, duration: float, seed: int, workers: int = 1
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--strategies", default=",".join(ANALYTIC + ("mpc-osqp",)))
-    p.add_argument("--runs", type=int, default=16, help="runs per (mode, analytic strategy)")
-    p.add_argument("--mpc-runs", type=int, default=8, help="runs per (mode, MPC strategy)")
+    # analytic runs take ~0.1 s: enough of them that the pool's start-up (~1-2 s of imports per
+    # worker, counted in runs/min) does not decide the 2-worker speed-up
+    p.add_argument("--runs", type=int, default=120, help="runs per (mode, analytic strategy)")
+    p.add_argument("--mpc-runs", type=int, default=24, help="runs per (mode, MPC strategy)")
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per scenario")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--modes", default="1,2,dask", help="comma list of 1, 2, dask")
