@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import math
+import threading
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
@@ -172,9 +173,10 @@ def rk4_expr(qdot: ca.Function, q: ca.SX, u: ca.SX, dt: float) -> ca.SX:
     return q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 
-#: Compiled plant blocks per (team, dt, steps): a team's rollouts and runs share them (a Team is
-#: equal to another with the same link lengths). One process evaluates them at a time.
-_BLOCKS: dict[tuple[Team, float, int], NumericFunction] = {}
+#: Compiled plant blocks per (team, dt, steps, thread): a team's rollouts and runs share them (a
+#: Team is equal to another with the same link lengths); a NumericFunction's buffers must not be
+#: shared between threads (e.g. a Dask worker with several threads).
+_BLOCKS: dict[tuple[Team, float, int, int], NumericFunction] = {}
 
 
 class _Plant:
@@ -191,7 +193,7 @@ class _Plant:
         self._parts = _parts(team) if grasp_gain > 0 else None
 
     def _compiled(self, m: int) -> NumericFunction:
-        key = (self.team, self.dt, m)
+        key = (self.team, self.dt, m, threading.get_ident())  # buffers are per thread
         fn = _BLOCKS.get(key)
         if fn is None:
             team, dt, sym = self.team, self.dt, self.team.sym
