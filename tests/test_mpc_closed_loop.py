@@ -199,3 +199,48 @@ def test_unknown_solver_is_a_clear_error() -> None:
     with pytest.raises(ConfigurationError, match="osqp, ipopt"):
         build_mpc_controller(sc, "gurobi")
     assert MpcSettings().backend == "osqp"
+
+
+def _fast_control(name: str = "bench-standard"):
+    """The scenario with a control period half the MPC's prediction step (0.05 vs 0.1 s)."""
+    sc = load_scenario(name)
+    data = sc.model_dump(mode="json", exclude_none=True)
+    data["control_period"] = 0.05
+    from npd_mpc.scenario import scenario_from_dict
+
+    return scenario_from_dict(data, name)
+
+
+def test_solve_period_holds_the_planned_stage_input() -> None:
+    """Default: a solve every prediction step (0.1 s); the call in between applies the plan's
+    first-stage input (zero-order hold, as predicted). solve_period = control period solves at
+    every call."""
+    sc = _fast_control()
+    team = sc.build_team()
+    world = sc.build_world(team)
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = simulate(team, sc.q0_array(), ctrl, 2.0, dt=sc.dt, control_period=0.05, world=world)
+    modes = [r["mode"] for r in res.info]
+    assert modes[0::2] == ["plan"] * 20 and modes[1::2] == ["hold"] * 20
+    rows = res.control_steps
+    for k in range(1, 40, 2):  # the held input is the one the previous solve applied
+        assert np.array_equal(res.u[rows[k]], res.u[rows[k - 1]])
+    assert len(ctrl.results) == 20 and ctrl.summary()["mpc_steps"] == 20
+    every = MpcController(team, sc.strategy.model_copy(update={"solve_period": 0.05}), world,
+                          sc.command_velocity(), solver="osqp")
+    res2 = simulate(team, sc.q0_array(), every, 2.0, dt=sc.dt, control_period=0.05, world=world)
+    assert all(r["mode"] == "plan" for r in res2.info) and len(every.results) == 40
+    assert res.grasp_error.max() <= GRASP_TOL and res.min_clearance > 0.0
+
+
+def test_a_failed_solve_is_retried_at_the_next_call() -> None:
+    sc = _fast_control()
+    team = sc.build_team()
+    world = sc.build_world(team)
+    ctrl = MpcController(team, sc.strategy, world, sc.command_velocity(), solver="osqp")
+    ctrl.reset(0.0, sc.q0_array())
+    _FailingBackend(ctrl.backend, {3})
+    res = simulate(team, sc.q0_array(), ctrl, 1.0, dt=sc.dt, control_period=0.05, world=world)
+    modes = [r["mode"] for r in res.info]
+    # solves 1, 2 at calls 0, 2; solve 3 (call 4) fails; call 5 solves again instead of holding
+    assert modes[:7] == ["plan", "hold", "plan", "hold", "shifted_plan", "plan", "hold"]

@@ -85,6 +85,9 @@ class ClearanceModel:
         self.fresh_stages = int(fresh_stages)
         self.reuse_radius = float(reuse_radius)
         self._cache: dict[int, tuple] = {}
+        self._circles_at: dict[float, FloatArray] = {}  # moving obstacles' circles per time
+        self._labels: dict[tuple, str] = {}
+        self._maps: dict[tuple[str, int], NumericFunction] = {}
         self._obstacle_world = None
         self._disc_radii: FloatArray | None = None
         if world is not None:
@@ -106,6 +109,12 @@ class ClearanceModel:
             self._static_circles = None
             if all(tuple(o.velocity) == (0.0, 0.0) for o in world.obstacles):
                 self._static_circles = self._obstacle_circles(0.0)
+            # the bounding-circle test of every (body, obstacle) pair as arrays: body radius,
+            # which robot's platform centre (-1: the object centre p_c), and whether the pair's
+            # height intervals overlap within the margin (else it can never bind)
+            self._body_r = np.array([b[1] for b in self._bodies])
+            self._body_robot = np.array([b[0] for b in self._bodies], dtype=int)
+            self._body_z = np.array([(b[2], b[3]) for b in self._bodies]).reshape(-1, 2)
 
     # ------------------------------------------------------------------ layout
     @property
@@ -152,6 +161,47 @@ class ClearanceModel:
                         float(np.max(np.hypot(*(pts - c).T))) + float(r2), o.bottom, o.top))
         return out
 
+    def _circle_array(self, t: float) -> FloatArray:
+        """:meth:`_obstacle_circles` at ``t`` as an (O, 5) array, kept per time for moving
+        obstacles (the stage times of consecutive calls recur)."""
+        if self._static_circles is not None:
+            arr = self.__dict__.get("_static_array")
+            if arr is None:
+                arr = self._static_array = np.array(self._static_circles, dtype=float).reshape(-1, 5)
+            return arr
+        arr = self._circles_at.get(t)
+        if arr is None:
+            if len(self._circles_at) > 4096:
+                self._circles_at.clear()
+            arr = np.array(self._obstacle_circles(t), dtype=float).reshape(-1, 5)
+            self._circles_at[t] = arr
+        return arr
+
+    def _near_all(self, zz: FloatArray, qq: FloatArray, times: FloatArray) -> np.ndarray:
+        """:meth:`_near` of every point zz[k] (configuration qq[k]) at times[k], as (M,) bool."""
+        m = zz.shape[0]
+        if not len(self.world.obstacles):  # type: ignore[union-attr]
+            return np.zeros(m, dtype=bool)
+        circ = np.stack([self._circle_array(float(t)) for t in times])  # (M, O, 5)
+        rob = self._body_robot
+        px = np.where(rob < 0, zz[:, :1], qq[:, 5 * np.maximum(rob, 0)])  # (M, B)
+        py = np.where(rob < 0, zz[:, 1:2], qq[:, 5 * np.maximum(rob, 0) + 1])
+        zb, zt = self._body_z[:, 0], self._body_z[:, 1]
+        ob, ot = circ[:, :, 3], circ[:, :, 4]  # (M, O)
+        vertical = np.maximum(zb[None, None, :] - ot[:, :, None], ob[:, :, None] - zt[None, None, :])
+        d = (np.hypot(px[:, None, :] - circ[:, :, 0:1], py[:, None, :] - circ[:, :, 1:2])
+             - circ[:, :, 2:3] - self._body_r[None, None, :])
+        return np.any((vertical <= self.margin) & (d < self.cutoff), axis=(1, 2))
+
+    def _mapped(self, name: str, m: int) -> NumericFunction:
+        """The reduced model's function ``name`` mapped over m points (one call for all)."""
+        fn = self._maps.get((name, m))
+        if fn is None:
+            if len(self._maps) > 16:
+                self._maps.clear()
+            fn = self._maps[(name, m)] = NumericFunction(self.model.sym[name].map(m))
+        return fn
+
     def _near(self, z: FloatArray, t: float) -> bool:
         """False when no body can be within the cut-off of any obstacle (bounding circles), or
         only vertically separated by more than the margin (such a pair can never bind)."""
@@ -187,13 +237,14 @@ class ClearanceModel:
         dp = self._disc_pairs
         assert dp is not None
         fn, pairs = dp
-        p, nz = len(pairs), self.model.n_z
-        d = np.empty((zz.shape[0], p))
-        g = np.empty((zz.shape[0], p, nz))
-        for k, z in enumerate(zz):
-            out = np.asarray(fn(z))
-            d[k] = out[:p]
-            g[k] = out[p:].reshape(nz, p).T
+        p, nz, m = len(pairs), self.model.n_z, zz.shape[0]
+        key = ("disc", m)
+        mapped = self._maps.get(key)
+        if mapped is None:
+            mapped = self._maps[key] = NumericFunction(fn.function.map(m))
+        out = np.asarray(mapped(np.asarray(zz, dtype=float).T)).reshape(p * (1 + nz), m)
+        d = out[:p].T.copy()
+        g = out[p:].reshape(nz, p, m).transpose(2, 1, 0).copy()
         return d, g, pairs
 
     # ------------------------------------------------------------------ rows
@@ -218,32 +269,43 @@ class ClearanceModel:
         if self.world is None:
             return out
         old, self._cache = self._cache, {}
-        discs = self.disc_pair_rows(zz[1:]) if self._disc_pairs is not None else None
-        stage_cands: list[tuple[list, list, list]] = []
+        pts = np.asarray(zz[1:], dtype=float)
+        times = t0 + (np.arange(h) + 1) * step
+        # the configurations of every stage point and the bounding-circle test, one call each
+        qq = np.asarray(self._mapped("q_of_z", h)(pts.T)).reshape(-1, h).T
+        near = self._near_all(pts, qq, times)
+        discs = self.disc_pair_rows(pts) if self._disc_pairs is not None else None
+        stage_cands: list[tuple[FloatArray, FloatArray, list[str]]] = []
         for k in range(h):
             t = t0 + (k + 1) * step
             z = zz[k + 1]
-            cand = self._cached_query(old, z, t, k + 1 <= self.fresh_stages)
+            cand = self._cached_query(old, z, t, k + 1 <= self.fresh_stages, qq[k], bool(near[k]))
             if discs is not None:
                 d, g, pairs = discs
-                near = np.flatnonzero(d[k] < self.cutoff)
-                cand = (cand[0] + [float(d[k, j] - g[k, j] @ z) for j in near],
-                        cand[1] + [g[k, j] for j in near],
-                        cand[2] + [f"platform{pairs[j][0]}-platform{pairs[j][1]}" for j in near])
+                sel = np.flatnonzero(d[k] < self.cutoff)
+                if sel.size:
+                    gk = g[k, sel]
+                    cand = (np.concatenate([cand[0], d[k, sel] - gk @ z]),
+                            np.concatenate([cand[1], gk]),
+                            cand[2] + [f"platform{pairs[j][0]}-platform{pairs[j][1]}" for j in sel])
             stage_cands.append(cand)
             self._fill(out, k, 0, cand, z)
         if self.midpoints:
             # midpoint rows reuse the affine rows (supporting half-spaces) of the two adjacent
             # stage points, imposed half-way: no extra geometry query
             for k in range(h):
-                prev = stage_cands[k - 1] if k > 0 else ([], [], [])
                 cur = stage_cands[k]
-                cand = (prev[0] + cur[0], prev[1] + cur[1],
-                        [f"{lab}@mid" for lab in prev[2] + cur[2]])
-                self._fill(out, k, kp, cand, 0.5 * (zz[k] + zz[k + 1]))
+                if k > 0 and len(stage_cands[k - 1][0]):
+                    prev = stage_cands[k - 1]
+                    cand = (np.concatenate([prev[0], cur[0]]), np.concatenate([prev[1], cur[1]]),
+                            prev[2] + cur[2])
+                else:
+                    cand = cur
+                self._fill(out, k, kp, cand, 0.5 * (zz[k] + zz[k + 1]), "@mid")
         return out
 
-    def _cached_query(self, old: dict, z: FloatArray, t: float, fresh: bool) -> tuple:
+    def _cached_query(self, old: dict, z: FloatArray, t: float, fresh: bool,
+                      q: FloatArray | None = None, near: bool | None = None) -> tuple:
         key = round(t * 1e6)
         hit = None if fresh or self.refresh <= 1 else old.get(key)
         if hit is not None:
@@ -252,41 +314,53 @@ class ClearanceModel:
                 self._cache[key] = (zp, cand, age + 1)
                 self.reused += 1
                 return cand
-        cand = self._query(z, t)
+        cand = self._query(z, t, q, near)
         self._cache[key] = (z.copy(), cand, 0)
         return cand
 
-    def _query(self, z: FloatArray, t: float) -> tuple[list, list, list]:
-        """(constants c, gradients, labels) of the obstacle pairs near z at time t, with
-        distance ~ c + grad^T z."""
-        if not self._near(z, t):
-            return [], [], []
-        res = self._obstacle_world.clearances_z(  # type: ignore[union-attr]
-            z, self.model, t=t, cutoff=self.cutoff, gradients=True
+    def _query(self, z: FloatArray, t: float, q: FloatArray | None = None,
+               near: bool | None = None) -> tuple[FloatArray, FloatArray, list[str]]:
+        """(constants c (m,), gradients (m, n_z), labels) of the obstacle pairs near z at time t,
+        with distance ~ c + grad^T z. ``q`` (the configuration of z) and ``near`` (its
+        :meth:`_near`) are computed when not given."""
+        nz = self.model.n_z
+        none = (np.empty(0), np.empty((0, nz)), [])
+        if not (self._near(z, t) if near is None else near):
+            return none
+        if q is None:
+            q = self.model.q_from_z(z)
+        # World.clearances_z without its per-call conversions: q and dq/dz of the stage points
+        # come from the mapped model functions (the same CasADi expressions)
+        res = self._obstacle_world.clearances(  # type: ignore[union-attr]
+            q, t=t, cutoff=self.cutoff, gradients=True
         )
         self.evaluations += 1
         if not len(res):
-            return [], [], []
-        g = res.grad_z
+            return none
+        assert res.grad_q is not None
+        g = res.grad_q @ self.model.num["dq_dz"](z)
         keep = np.linalg.norm(g, axis=1) > 1e-12
         if not self.robot_pairs:
             keep &= ~res.is_robot_pair
         idx = np.flatnonzero(keep)
-        labels = [
-            pair_label(str(res.kind[j]), int(res.robot[j]), int(res.other[j]),
-                       bool(res.is_robot_pair[j]))
-            for j in idx
-        ]
-        consts = (res.distance[idx] - g[idx] @ z).tolist()
-        return consts, list(g[idx]), labels
+        labels = [self._label(str(res.kind[j]), int(res.robot[j]), int(res.other[j]),
+                              bool(res.is_robot_pair[j])) for j in idx]
+        gi = g[idx]
+        return res.distance[idx] - gi @ z, gi, labels
 
-    def _fill(self, out: ClearanceRows, k: int, col: int, cand: tuple[list, list, list],
-              z: FloatArray) -> None:
-        consts, grads, labels = cand
-        if not consts:
+    def _label(self, kind: str, robot: int, other: int, is_robot_pair: bool) -> str:
+        key = (kind, robot, other, is_robot_pair)
+        lab = self._labels.get(key)
+        if lab is None:
+            lab = self._labels[key] = pair_label(kind, robot, other, is_robot_pair)
+        return lab
+
+    def _fill(self, out: ClearanceRows, k: int, col: int,
+              cand: tuple[FloatArray, FloatArray, list[str]], z: FloatArray,
+              suffix: str = "") -> None:
+        c, g, labels = cand
+        if not len(c):
             return
-        c = np.asarray(consts)
-        g = np.asarray(grads)
         dist = c + g @ z
         order = np.argsort(dist, kind="stable")[: self.k_pairs]
         m = order.size
@@ -294,4 +368,4 @@ class ClearanceModel:
         out.grad[k, col : col + m] = g[order]
         out.offset[k, col : col + m] = c[order]  # type: ignore[index]
         out.active[k, col : col + m] = True
-        out.labels[k] += [labels[j] for j in order]
+        out.labels[k] += [labels[j] + suffix for j in order.tolist()]

@@ -1,8 +1,10 @@
 """The closed-loop MPC controller: real-time iterations with fallback and a safe stop.
 
-Every control period the measured configuration q (from the full-model plant) is mapped to the
-reduced state z, the previous plan is shifted by the elapsed time and rolled out from z as the
-linearisation point, and the backend solves (one SQP iteration by default: real-time iteration).
+Every ``solve_period`` (default: the prediction step) the measured configuration q (from the
+full-model plant) is mapped to the reduced state z, the previous plan is shifted by the elapsed
+time and rolled out from z as the linearisation point, and the backend solves (one SQP iteration
+by default: real-time iteration). Calls in between (a control period shorter than the step) hold
+the current stage's planned input, as the prediction model does.
 
 Failure handling: a solve that fails, is infeasible, or whose clearance slack exceeds
 ``max_violation`` (contact predicted) never raises. The controller replays the shifted previous
@@ -106,6 +108,7 @@ class MpcController(Controller):
         self._plan_t = 0.0
         self._u_prev = np.zeros(self.team.n_u)
         self._fallback_steps = 0
+        self._last_mode = ""
         self._stall_since: float | None = None
         self._target_idx = 0
         self._heading: float | None = None
@@ -169,10 +172,28 @@ class MpcController(Controller):
         return int(np.floor((t - self._plan_t) / self.problem.step + 0.5))  # type: ignore[union-attr]
 
     # ------------------------------------------------------------------ the step
+    def _held_input(self, t: float) -> FloatArray | None:
+        """The last plan's input of the stage containing ``t`` when no solve is due (the last
+        call solved successfully and less than ``solve_period`` has passed), else None."""
+        if self._plan_u is None or self._fallback_steps or self._last_mode != "plan":
+            return None
+        step = self.settings.step
+        period = self.settings.solve_period or step
+        elapsed = t - self._plan_t
+        if elapsed >= period - 1e-9:
+            return None
+        return self._plan_u[min(int(elapsed / step + 1e-9), len(self._plan_u) - 1)].copy()
+
     def __call__(self, t: float, q: FloatArray) -> FloatArray:
-        t_call = time.perf_counter()
         if self.model is None or self.problem is None or self.backend is None:
             self.reset(t, q)
+        held = self._held_input(t)
+        if held is not None:  # between solves: zero-order hold of the plan, as predicted
+            self._u_prev = held.copy()
+            self.applied.append(held.copy())
+            self._info = {"mode": "hold"}
+            return held
+        t_call = time.perf_counter()
         pr, be, s = self.problem, self.backend, self.settings
         assert pr is not None and be is not None and self.model is not None
         z = self.model.z_from_q(q)
@@ -245,6 +266,7 @@ class MpcController(Controller):
             if np.hypot(*(target - z[:2])) < s.goal_tolerance and speed < s.stall_speed:
                 self.done = True
         self._u_prev = u.copy()
+        self._last_mode = mode
         self.applied.append(u.copy())
         info = res.as_dict()
         # the whole MPC step (references, rollout, clearances, linearisation, solve, fallback

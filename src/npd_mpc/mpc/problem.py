@@ -571,9 +571,25 @@ class MpcProblem:
         return Reference(v_ref=v_ref, phi_ref=phi_ref, u_prev=up, goal=goal_path)
 
 
+_SCATTER: dict[tuple, tuple[np.ndarray, FloatArray]] = {}
+
+
+def _scatter(pattern: ca.Sparsity) -> tuple[np.ndarray, FloatArray]:
+    """(column of each nonzero, 0/1 matrix adding each nonzero into its row) of ``pattern``,
+    built once per pattern."""
+    key = (pattern.size1(), pattern.size2(), tuple(pattern.colind()), tuple(pattern.row()))
+    hit = _SCATTER.get(key)
+    if hit is None:
+        if len(_SCATTER) > 256:
+            _SCATTER.clear()
+        rows, cols = (np.asarray(v) for v in pattern.get_triplet())
+        scatter = np.zeros((rows.size, pattern.size1()))
+        scatter[np.arange(rows.size), rows] = 1.0
+        hit = _SCATTER[key] = (cols, scatter)
+    return hit
+
+
 def _batched_matvec(pattern: ca.Sparsity, nz: FloatArray, x: FloatArray) -> FloatArray:
     """For each stage k: (sparse matrix with nonzeros nz[:, k]) @ x[k]; returns (H, rows)."""
-    rows, cols = (np.asarray(v) for v in pattern.get_triplet())
-    scatter = np.zeros((rows.size, pattern.size1()))
-    scatter[np.arange(rows.size), rows] = 1.0
+    cols, scatter = _scatter(pattern)
     return (nz.T * x[:, cols]) @ scatter

@@ -28,6 +28,14 @@ class MpcSettings(BaseModel):
     )
     horizon: int = Field(default=20, ge=2, le=400, description="Number of prediction stages H.")
     step: float = Field(default=0.1, gt=0.0, le=2.0, description="Prediction step [s].")
+    solve_period: float | None = Field(
+        default=None,
+        gt=0.0,
+        description="Time between solves in closed loop [s]; None: the prediction step. Called "
+        "more often (the scenario's control_period), the controller holds the current stage's "
+        "planned input, exactly as the prediction model does; a step after a failed solve always "
+        "solves. Set it to the control period to solve at every call.",
+    )
 
     # --- cost -------------------------------------------------------------------------------
     w_track: float = Field(
