@@ -10,7 +10,8 @@ mean over a batch of random configurations near the centre (so pairs, cut-offs a
 see varied poses). Columns: "full" = every pair exactly (no broad phase); "cutoff" = only pairs
 closer than the cut-off (broad phase + exact narrow phase), "+grad" with gradients w.r.t. q,
 "cut+z"/"cut+grad_z" the same through the reduced state z (``clearances_z``); "min_clear" =
-``min_clearance`` (the simulator's per-step query, branch and bound), "in_coll" = ``in_collision``;
+``min_clearance`` (branch and bound), "bound5" = ``clearance_bounds`` of 5 poses (one control
+period of the simulator's "minimum" clearance mode) per pose, "in_coll" = ``in_collision``;
 "swept" = ``swept_clearances`` of one straight 3 m translation (all bodies x obstacles, exact).
 """
 
@@ -139,7 +140,7 @@ def main() -> None:
         f"broad phase {args.broadphase}; times in microseconds per evaluation"
     )
     cols = ("full", "full+grad", "cutoff", "cutoff+grad", "cut+z", "cut+grad_z", "min_clear",
-            "in_coll", "swept")
+            "bound5", "in_coll", "swept")
     print(f"{'obstacles':>9} {'pairs':>6} " + " ".join(f"{c:>{max(len(c), 7)}}" for c in cols)
           + f" {'pairs<cut':>9}")
     cut = args.cutoff
@@ -156,6 +157,9 @@ def main() -> None:
             bench(lambda z, w=w: w.clearances_z(z, model, cutoff=cut), zs),
             bench(lambda z, w=w: w.clearances_z(z, model, cutoff=cut, gradients=True), zs),
             bench(lambda q, w=w: w.min_clearance(q), qs),
+            # the simulator's per-step query in its "minimum" clearance mode: compiled bounds of
+            # one control period (5 poses), per pose
+            bench(lambda q, w=w: w.clearance_bounds(np.tile(q, (5, 1)), 0.0), qs) / 5,
             bench(lambda q, w=w: w.in_collision(q), qs),
             bench(lambda q, w=w: w.swept_clearances(q, [[0.0, 0.0], [3.0, 0.0]]), few),
         ]
