@@ -48,6 +48,7 @@ class OsqpBackend(Backend):
             "eps_rel": s.osqp_eps,
             "max_iter": s.osqp_max_iter,
             "rho": s.osqp_rho,
+            "scaling": s.osqp_scaling,
             "adaptive_rho": True,
             "adaptive_rho_interval": s.osqp_rho_interval,
             "check_termination": 5,

@@ -155,6 +155,14 @@ class MpcSettings(BaseModel):
     osqp_max_iter: int = Field(default=4000, ge=10, description="OSQP iteration cap per QP.")
     osqp_eps: float = Field(default=1e-3, gt=0.0, description="OSQP absolute and relative tolerance.")
     osqp_rho: float = Field(default=1.0, gt=0.0, description="OSQP initial ADMM step rho.")
+    osqp_scaling: int = Field(
+        default=1,
+        ge=0,
+        le=100,
+        description="OSQP Ruiz equilibration passes. Every closed-loop step updates the matrix, "
+        "which re-runs them; one pass conditions these QPs about as well as OSQP's default 10 "
+        "(same outcomes on the batch families, ~10 % less time per run); 0 is much slower.",
+    )
     osqp_rho_interval: int = Field(
         default=50, ge=1, description="OSQP adaptive_rho_interval (fixed: deterministic runs)."
     )
