@@ -204,7 +204,7 @@ class _Plant:
             step = ca.Function("rk4_step", [q, u, hd],
                                [qn, ca.norm_2(sym.grasp_map(qn) - hd), sym.arm_body(qn)[0, :].T])
             qm, um, hm = (ca.MX.sym(n, v.sparsity()) for n, v in (("q", q), ("u", u), ("hd", hd)))
-            outs = step.mapaccum("rk4_block", m)(qm, ca.repmat(um, 1, m), ca.repmat(hm, 1, m))
+            outs = step.mapaccum("rk4_block", m).call([qm, ca.repmat(um, 1, m), ca.repmat(hm, 1, m)])
             fn = NumericFunction(ca.Function("plant_block", [qm, um, hm], outs))
             if len(_BLOCKS) >= 64:
                 _BLOCKS.pop(next(iter(_BLOCKS)))
@@ -404,7 +404,7 @@ def simulate(
             infos.append({"t": t, **controller.info()})
             m = min(ratio, n_steps - k)
             qs, ge, xs = plant.block(qk, u, m)
-            ts = t0 + dt * np.arange(k + 1, k + m + 1)
+            ts = t0 + dt * np.arange(k + 1, k + m + 1, dtype=np.float64)
             # the first step that ends the run, and why (same order of checks as step by step)
             finite = np.isfinite(qs).all(axis=1)
             keep = m if finite.all() else int(np.argmin(finite))
@@ -448,7 +448,7 @@ def simulate(
     clear = log.finish(n) if log is not None else None
     return SimulationResult(
         team=team,
-        t=t0 + dt * np.arange(n),
+        t=t0 + dt * np.arange(n, dtype=np.float64),
         q=np.concatenate(q_blocks),
         u=np.concatenate(u_rows)[:n],
         grasp_error=np.concatenate(ge_blocks),

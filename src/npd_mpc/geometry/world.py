@@ -570,8 +570,10 @@ class World:
         import casadi as ca
 
         q, t = ca.SX.sym("q", DOF_PER_ROBOT * self._n), ca.SX.sym("t")
-        centres, plat = [], []
-        sx = sy = 0.0
+        centres: list[tuple[Any, ...]] = []  # (x, y) circle centres or (ax, ay, bx, by) segments
+        plat = []
+        sx: Any = 0.0
+        sy: Any = 0.0
         for i in range(self._n):
             x, y, phi, al, be = (q[DOF_PER_ROBOT * i + k] for k in range(DOF_PER_ROBOT))
             a1, a2 = phi + al, phi + al + be

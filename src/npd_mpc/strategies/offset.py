@@ -62,7 +62,7 @@ class OffsetRollout:
             qn = rk4_expr(sym.qdot_locked, q, u, dt)
             step = ca.Function("offset_step", [q, y], [qn, sym.arm_body(qn)[0, :].T])
             qm, ym = ca.MX.sym("q", team.n_q), ca.MX.sym("y")
-            outs = step.mapaccum("offset_rollout", m)(qm, ca.repmat(ym, 1, m))
+            outs = step.mapaccum("offset_rollout", m).call([qm, ca.repmat(ym, 1, m)])
             fn = self._fns[m] = NumericFunction(ca.Function("offset_chunk", [qm, ym], outs))
         return fn
 
