@@ -324,7 +324,7 @@ class ClearanceModel:
         with distance ~ c + grad^T z. ``q`` (the configuration of z) and ``near`` (its
         :meth:`_near`) are computed when not given."""
         nz = self.model.n_z
-        none = (np.empty(0), np.empty((0, nz)), [])
+        none: tuple[FloatArray, FloatArray, list[str]] = (np.empty(0), np.empty((0, nz)), [])
         if not (self._near(z, t) if near is None else near):
             return none
         if q is None:

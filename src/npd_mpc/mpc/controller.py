@@ -89,7 +89,8 @@ class MpcController(Controller):
         self.settings = settings
         self.world = world
         self.velocity = np.asarray(velocity, dtype=float).reshape(2)
-        targets = [] if waypoints is None else [np.asarray(w, float).reshape(2) for w in waypoints]
+        targets = ([] if waypoints is None else
+                   list(np.asarray(waypoints, dtype=float).reshape(-1, 2)))
         if goal is not None:
             targets.append(np.asarray(goal, float).reshape(2))
         self.targets = targets
@@ -113,8 +114,9 @@ class MpcController(Controller):
         self._target_idx = 0
         self._heading: float | None = None
         if self.targets:
-            d = self.targets[0] - (self.model.z_from_q(self._q0)[:2] if self._q0 is not None
-                                   else np.zeros(2))
+            start = (self.model.z_from_q(self._q0)[:2]
+                     if self._q0 is not None and self.model is not None else np.zeros(2))
+            d = self.targets[0] - start
             self._heading = float(np.arctan2(d[1], d[0])) if np.hypot(*d) > 0 else None
         self._info: dict[str, Any] = {}
         self.results: list[dict[str, Any]] = []

@@ -124,7 +124,7 @@ def plan_scenario(
     zbar = problem.rollout(z0, ubar)
     n_iter = iterations if iterations is not None else settings.plan_iterations
     res = backend.solve(z0, 0.0, ref, zbar, ubar, n_iter, settings.tolerance)
-    t = np.arange(stages + 1) * problem.step
+    t = np.arange(stages + 1, dtype=np.float64) * problem.step
     if not res.ok:
         u_plan = np.zeros((stages, model.n_u))
         z_plan = problem.rollout(z0, u_plan)

@@ -290,10 +290,10 @@ class MpcProblem:
         dx = ca.jacobian(x, z)
         self.sp_a, self.sp_b = ja.sparsity(), jb.sparsity()
         self.sp_gz, self.sp_gu, self.sp_dx = gz.sparsity(), gu.sparsity(), dx.sparsity()
-        stage_out = ca.vertcat(
-            f_next, *ja.nonzeros(), *jb.nonzeros(), g, *gz.nonzeros(), *gu.nonzeros()
-        )
-        state_out = ca.vertcat(x, *dx.nonzeros())
+        # each Jacobian's structural nonzeros as one column, in CasADi's nonzero order
+        cols = [ca.SX(m.nz[:]) if m.nnz() else ca.SX(0, 1) for m in (ja, jb, gz, gu, dx)]
+        stage_out = ca.vertcat(f_next, cols[0], cols[1], g, cols[2], cols[3])
+        state_out = ca.vertcat(x, cols[4])
         stage = ca.Function("mpc_stage", [z, u], [stage_out])
         state = ca.Function("mpc_state", [z], [state_out])
         self._sizes = [nz, ja.nnz(), jb.nnz(), 4 * self.n, gz.nnz(), gu.nnz()]
