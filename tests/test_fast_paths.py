@@ -285,3 +285,20 @@ def test_clearances_without_platform_pairs_is_the_obstacle_part() -> None:
         assert not part.is_robot_pair.any()
         np.testing.assert_array_equal(part.distance, full.distance[keep])
         np.testing.assert_array_equal(part.grad_q, full.grad_q[keep])
+
+
+def test_large_world_bound_fallback_is_a_weaker_valid_bound() -> None:
+    """Above COMPILED_BOUND_PAIRS the per-pose coarse bound is used: never above the compiled
+    (refined) bound, never above the exact clearance."""
+    rng = np.random.default_rng(23)
+    team = Team([(1.0, 0.8)] * 3)
+    obstacles = random_obstacles(rng, 12)
+    compiled = World(team, mixed_geometry(3), obstacles)
+    fallback = World(team, mixed_geometry(3), obstacles)
+    fallback.COMPILED_BOUND_PAIRS = 0
+    qs = np.array([random_q(rng, 3) for _ in range(40)])
+    a = compiled.obstacle_clearance_bounds(qs, 0.0)
+    b = fallback.obstacle_clearance_bounds(qs, 0.0)
+    exact = np.array([compiled.min_clearance_obstacles(q) for q in qs])
+    assert np.all(b <= a + 1e-12) and np.all(a <= exact + 1e-12)
+    assert np.any(b < a - 1e-6)  # the refinement is tighter somewhere

@@ -45,6 +45,20 @@ def _path(z0: np.ndarray, h: int, seed: int) -> np.ndarray:
     return zz
 
 
+def _near_reference(cm: ClearanceModel, z: np.ndarray, t: float) -> bool:
+    """The per-point bound test: False when no body's circle comes within the cut-off of any
+    obstacle's, or only vertically separated by more than the margin."""
+    q = cm.model.num["q_of_z"](z)
+    for cx, cy, ro, ob, ot in cm._obstacle_circles(t):
+        for i, rb, zb, zt in cm._bodies:
+            if max(zb - ot, ob - zt) > cm.margin:
+                continue
+            px, py = (z[0], z[1]) if i < 0 else (q[5 * i], q[5 * i + 1])
+            if np.hypot(px - cx, py - cy) - ro - rb < cm.cutoff:
+                return True
+    return False
+
+
 def _reference_rows(cm: ClearanceModel, zz: np.ndarray, t0: float, step: float):
     """The per-point algorithm: (distance, grad, active, labels) of every row block."""
     h, nz, kp = zz.shape[0] - 1, zz.shape[1], cm.k_pairs
@@ -58,7 +72,7 @@ def _reference_rows(cm: ClearanceModel, zz: np.ndarray, t0: float, step: float):
     for k in range(h):
         z, t = zz[k + 1], t0 + (k + 1) * step
         c, g, lab = [], [], []
-        if cm._near(z, t):
+        if _near_reference(cm, z, t):
             res = cm._obstacle_world.clearances_z(z, cm.model, t=t, cutoff=cm.cutoff,
                                                   gradients=True)
             for j in range(len(res)):
@@ -124,7 +138,7 @@ def test_array_bound_test_equals_the_per_point_one(moving: bool) -> None:
     times = rng.uniform(0.0, 2.0, 60)
     qq = np.array([model.q_from_z(z) for z in pts])
     got = cm._near_all(pts, qq, times)
-    want = np.array([cm._near(z, float(t)) for z, t in zip(pts, times)])
+    want = np.array([_near_reference(cm, z, float(t)) for z, t in zip(pts, times)])
     assert np.array_equal(got, want)
     assert want.any() and not want.all()
 

@@ -181,21 +181,6 @@ class PairBounds:
         :meth:`refine` adds the diagonal case)."""
         return np.maximum(dist - self._rsum_balls, self._gap_balls)
 
-    def coarse_min(self, centres: np.ndarray, times: np.ndarray) -> np.ndarray:
-        """(K,) lower bound [m] of the smallest body-obstacle distance of K poses at once: the
-        :meth:`coarse` bound of every pair, minimised per pose. ``centres`` (K, B) complex body
-        bounding-circle centres, ``times`` (K,) [s] (obstacles move with their velocities)."""
-        k = centres.shape[0]
-        if self._c0.size == 0:
-            return np.full(k, np.inf)
-        if self.moving:
-            oc = self._c0[None, :] + np.asarray(times, dtype=float)[:, None] * self._vel[None, :]
-        else:
-            oc = self._c0[None, :]
-        dist = np.abs(centres[:, :, None] - oc[:, None, :])
-        coarse = np.maximum(dist - self._rsum_balls, self._gap_balls)
-        return coarse.reshape(k, -1).min(axis=1)
-
     def refined_min_expr(self, bodies: list[tuple], t: Any) -> Any:
         """CasADi expression of the smallest per-pair lower bound of :meth:`refine` (or
         :meth:`refine_segment`) over every pair, for one pose: ``bodies`` per body either

@@ -544,34 +544,18 @@ class World:
                 best = d
         return best
 
-    def body_centres(self, qs: ArrayLike) -> NDArray[np.complex128]:
-        """Bounding-circle centres x + iy of every body (the broad phase's, :attr:`bodies` order)
-        for K configurations at once: ``qs`` (K, 5N) -> (K, B) complex."""
-        Q = np.asarray(qs, dtype=float).reshape(-1, DOF_PER_ROBOT * self._n)
-        x, y, phi = Q[:, 0::5], Q[:, 1::5], Q[:, 2::5]
-        a1 = phi + Q[:, 3::5]
-        a2 = a1 + Q[:, 4::5]
-        c = x + 1j * y
-        e = c + np.asarray(self._l1) * np.exp(1j * a1)
-        p = e + np.asarray(self._l2) * np.exp(1j * a2)
-        per_robot = np.stack([c, 0.5 * (c + e), 0.5 * (e + p)], axis=2).reshape(Q.shape[0], -1)
-        if self.geometry.object is None:
-            return per_robot
-        return np.concatenate([per_robot, p.mean(axis=1, keepdims=True)], axis=1)
-
-    #: Above this many (body, obstacle) pairs :meth:`clearance_bounds` stays in numpy instead of
-    #: compiling one CasADi expression of every pair.
+    #: Above this many (body, obstacle) pairs :meth:`obstacle_clearance_bounds` evaluates the
+    #: broad phase pose by pose instead of compiling one CasADi expression of every pair.
     COMPILED_BOUND_PAIRS = 4000
 
     @functools.cached_property
     def _bounds_fn(self) -> Any:
-        """One compiled evaluation of (obstacle lower bound, cylinder-platform clearance) at one
-        (q, t): ~3 us against ~60 us of small numpy operations for a single pose."""
+        """The refined broad-phase lower bound of the body-obstacle clearance at one (q, t),
+        compiled: ~3 us against ~60 us of small numpy operations for a single pose."""
         import casadi as ca
 
         q, t = ca.SX.sym("q", DOF_PER_ROBOT * self._n), ca.SX.sym("t")
         centres: list[tuple[Any, ...]] = []  # (x, y) circle centres or (ax, ay, bx, by) segments
-        plat = []
         sx: Any = 0.0
         sy: Any = 0.0
         for i in range(self._n):
@@ -587,17 +571,11 @@ class World:
             sx, sy = sx + px, sy + py
         if self.geometry.object is not None:
             centres.append((sx / self._n, sy / self._n))
-        for (u, v, _, _), cyl in zip(self._platform_pairs, self._platform_cyl):
-            if cyl is not None and self.platform_pairs:
-                (xu, yu), (xv, yv) = centres[3 * u], centres[3 * v]
-                d = ca.sqrt((xu - xv) ** 2 + (yu - yv) ** 2) - cyl[0] - cyl[1]
-                plat.append(ca.fmax(d, cyl[2]))
         lb = self.bounds.refined_min_expr(centres, t) - _SLACK
-        pp = ca.mmin(ca.vertcat(*plat)) if plat else ca.inf
-        return ca.Function("clearance_bounds", [q, t], [ca.vertcat(lb, pp)])
+        return ca.Function("clearance_bound", [q, t], [lb])
 
     def _bounds_block(self, k: int) -> Any:
-        """:attr:`_bounds_fn` mapped over k poses: (5N, k) configurations, (k,) times -> (2, k)."""
+        """:attr:`_bounds_fn` mapped over k poses: (5N, k) configurations, (k,) times -> (k,)."""
         from ..team import NumericFunction
 
         cache = self.__dict__.setdefault("_bounds_blocks", {})
@@ -609,45 +587,40 @@ class World:
         return fn
 
     def clearance_bounds(self, qs: ArrayLike, times: ArrayLike | float = 0.0) -> tuple[FloatArray, FloatArray]:
-        """(lower bounds of the body-obstacle clearance, exact platform clearances) of K poses:
-        for small worlds compiled per pose with the refined per-pair bound of the broad phase
-        (segments for capsule links: exact for a capsule against a cylinder), else the
-        vectorised :meth:`obstacle_clearance_bounds` and :meth:`platform_clearances`. The
+        """(:meth:`obstacle_clearance_bounds`, :meth:`platform_clearances`) of K poses: the
         per-step query of the simulator's ``"minimum"`` clearance mode."""
         Q = np.asarray(qs, dtype=float).reshape(-1, DOF_PER_ROBOT * self._n)
-        ts = np.broadcast_to(np.asarray(times, dtype=float), (Q.shape[0],))
-        if len(self.bodies) * self._n_obs > self.COMPILED_BOUND_PAIRS:
-            return self.obstacle_clearance_bounds(Q, ts), self.platform_clearances(Q)
-        out = self._bounds_block(Q.shape[0])(Q.T, ts).reshape(2, -1)  # (2, K)
-        lb, plat = out[0].copy(), out[1].copy()
-        if self.platform_pairs and any(c is None for c in self._platform_cyl):
-            plat = np.minimum(plat, self.platform_clearances(Q, cylinders=False))
-        return lb, plat
+        return self.obstacle_clearance_bounds(Q, times), self.platform_clearances(Q)
 
     def obstacle_clearance_bounds(self, qs: ArrayLike, times: ArrayLike | float = 0.0) -> FloatArray:
         """(K,) lower bounds [m] of the smallest body-obstacle clearance at K configurations ``qs``
-        (K, 5N) and times ``times`` (K,) [s], all at once in numpy (bounding circles and height
-        intervals, the broad phase's bound). Never above the exact value
-        (:meth:`min_clearance_obstacles`), typically below it by up to a body's bounding radius:
-        a pose whose bound is above some level cannot come closer, so callers evaluate the exact
-        clearance only where it matters (``inf`` without obstacles)."""
+        (K, 5N) and times ``times`` (K,) [s]: the broad phase's per-pair bound (bounding circles,
+        segments for capsule links, height intervals), minimised over the pairs. Never above the
+        exact value (:meth:`min_clearance_obstacles`): a pose whose bound is above some level
+        cannot come closer, so callers evaluate the exact clearance only where it matters
+        (``inf`` without obstacles). Compiled for all K at once; for worlds above
+        :attr:`COMPILED_BOUND_PAIRS` pairs, the coarse circle bound pose by pose."""
         Q = np.asarray(qs, dtype=float).reshape(-1, DOF_PER_ROBOT * self._n)
         ts = np.broadcast_to(np.asarray(times, dtype=float), (Q.shape[0],))
-        return self.bounds.coarse_min(self.body_centres(Q), ts) - _SLACK
+        if len(self.bodies) * self._n_obs <= self.COMPILED_BOUND_PAIRS:
+            return self._bounds_block(Q.shape[0])(Q.T, ts).reshape(-1).copy()
+        pb = self.bounds
+        out = np.array([pb.coarse(pb.distances(self._pose(q)[1], float(t))).min()
+                        for q, t in zip(Q, ts)])
+        return out - _SLACK
 
-    def platform_clearances(self, qs: ArrayLike, cylinders: bool = True,
-                            robot: int | None = None) -> FloatArray:
+    def platform_clearances(self, qs: ArrayLike, robot: int | None = None) -> FloatArray:
         """(K,) exact smallest platform-pair distance [m] at K configurations ``qs`` (K, 5N), the
         platform part of :meth:`min_clearance` (``inf`` without platform pairs). Cylinder pairs
-        are evaluated for all K at once in closed form (left out with ``cylinders=False``); other
-        pairs pose by pose; with ``robot`` only the pairs of that robot."""
+        are evaluated for all K at once in closed form, other pairs pose by pose; with ``robot``
+        only the pairs of that robot."""
         Q = np.asarray(qs, dtype=float).reshape(-1, DOF_PER_ROBOT * self._n)
         out = np.full(Q.shape[0], np.inf)
         if not (self.platform_pairs and self._platform_pairs):
             return out
         pairs = [(pair, c) for pair, c in zip(self._platform_pairs, self._platform_cyl)
                  if robot is None or robot in pair[:2]]
-        cyl = [(u, v, c) for (u, v, _, _), c in pairs if c is not None and cylinders]
+        cyl = [(u, v, c) for (u, v, _, _), c in pairs if c is not None]
         if cyl:
             c = Q[:, 0::5] + 1j * Q[:, 1::5]
             iu, iv = [u for u, _, _ in cyl], [v for _, v, _ in cyl]

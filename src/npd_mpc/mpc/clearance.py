@@ -178,7 +178,9 @@ class ClearanceModel:
         return arr
 
     def _near_all(self, zz: FloatArray, qq: FloatArray, times: FloatArray) -> np.ndarray:
-        """:meth:`_near` of every point zz[k] (configuration qq[k]) at times[k], as (M,) bool."""
+        """For every point zz[k] (configuration qq[k]) at times[k], (M,) bool: False when no body
+        can be within the cut-off of any obstacle (bounding circles), or only vertically separated
+        by more than the margin (such a pair can never bind)."""
         m = zz.shape[0]
         if not len(self.world.obstacles):  # type: ignore[union-attr]
             return np.zeros(m, dtype=bool)
@@ -201,19 +203,6 @@ class ClearanceModel:
                 self._maps.clear()
             fn = self._maps[(name, m)] = NumericFunction(self.model.sym[name].map(m))
         return fn
-
-    def _near(self, z: FloatArray, t: float) -> bool:
-        """False when no body can be within the cut-off of any obstacle (bounding circles), or
-        only vertically separated by more than the margin (such a pair can never bind)."""
-        q = self.model.num["q_of_z"](z)
-        for cx, cy, ro, ob, ot in self._obstacle_circles(t):
-            for i, rb, zb, zt in self._bodies:
-                if max(zb - ot, ob - zt) > self.margin:
-                    continue
-                px, py = (z[0], z[1]) if i < 0 else (q[5 * i], q[5 * i + 1])
-                if math.hypot(px - cx, py - cy) - ro - rb < self.cutoff:
-                    return True
-        return False
 
     # ------------------------------------------------------------------ platform discs
     @cached_property
@@ -305,7 +294,7 @@ class ClearanceModel:
         return out
 
     def _cached_query(self, old: dict, z: FloatArray, t: float, fresh: bool,
-                      q: FloatArray | None = None, near: bool | None = None) -> tuple:
+                      q: FloatArray, near: bool) -> tuple:
         key = round(t * 1e6)
         hit = None if fresh or self.refresh <= 1 else old.get(key)
         if hit is not None:
@@ -318,19 +307,16 @@ class ClearanceModel:
         self._cache[key] = (z.copy(), cand, 0)
         return cand
 
-    def _query(self, z: FloatArray, t: float, q: FloatArray | None = None,
-               near: bool | None = None) -> tuple[FloatArray, FloatArray, list[str]]:
+    def _query(self, z: FloatArray, t: float, q: FloatArray,
+               near: bool) -> tuple[FloatArray, FloatArray, list[str]]:
         """(constants c (m,), gradients (m, n_z), labels) of the obstacle pairs near z at time t,
-        with distance ~ c + grad^T z. ``q`` (the configuration of z) and ``near`` (its
-        :meth:`_near`) are computed when not given."""
+        with distance ~ c + grad^T z; ``q`` is the configuration of z and ``near`` its bound test
+        (:meth:`_near_all`)."""
         nz = self.model.n_z
         none: tuple[FloatArray, FloatArray, list[str]] = (np.empty(0), np.empty((0, nz)), [])
-        if not (self._near(z, t) if near is None else near):
+        if not near:
             return none
-        if q is None:
-            q = self.model.q_from_z(z)
-        # World.clearances_z without its per-call conversions: q and dq/dz of the stage points
-        # come from the mapped model functions (the same CasADi expressions)
+        # World.clearances_z without its per-call conversions (q comes from the mapped call)
         res = self._obstacle_world.clearances(  # type: ignore[union-attr]
             q, t=t, cutoff=self.cutoff, gradients=True
         )

@@ -139,17 +139,6 @@ def swept_clearances(
                                   np.array([0.0, duration]), t0, bodies, cutoff)
 
 
-def swept_path_clearances(
-    world: World, q: ArrayLike, displacements: ArrayLike, times: ArrayLike, t0: float = 0.0,
-    bodies: ArrayLike | None = None,
-) -> FloatArray:
-    """Like :func:`swept_clearances` for a polyline translation: the formation at ``q`` is at
-    ``q + displacements[k]`` (K, 2) [m] at time ``t0 + times[k]`` [s], moving straight between
-    samples. Exact for the polyline; (B, O), rows outside the mask ``bodies`` left inf
-    (:meth:`World.swept_clearances <npd_mpc.geometry.World.swept_clearances>`)."""
-    return world.swept_clearances(q, displacements, times, t0, bodies)
-
-
 def body_robot(world: World) -> FloatArray:
     """Robot index of every body of ``world`` (-1 for the object), shape (B,)."""
     return np.array([i for _, i in world.bodies], dtype=int)

@@ -19,19 +19,11 @@ from ..errors import InfeasibleError
 from ..geometry import World
 from ..geometry.sweep import LateralSweep
 from ..simulate import Controller, rk4_expr
-from ..team import DOF_PER_ROBOT, FloatArray, NumericFunction, Team
+from ..team import FloatArray, NumericFunction, Team
 from .base import TravelFrame, ee_points, settled_configuration
 
 _OFFSET_STEP = 0.01  # [m] resolution of the lateral-offset search
 _ROLLOUT_DT = 0.05  # [s] step of the closed-loop check of a candidate offset
-
-
-def shifted(team: Team, q: FloatArray, delta: FloatArray) -> FloatArray:
-    """q with every platform translated by ``delta`` (2,) [m]."""
-    qq = np.array(q, dtype=float)
-    for i in range(team.n_robots):
-        qq[DOF_PER_ROBOT * i : DOF_PER_ROBOT * i + 2] += delta
-    return qq
 
 
 class OffsetRollout:
