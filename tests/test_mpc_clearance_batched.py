@@ -117,7 +117,7 @@ def test_batched_rows_equal_the_per_point_algorithm(moving: bool, seed: int) -> 
     _, model, z0, world = _setup(moving)
     cm = ClearanceModel(world, model, k_pairs=12, cutoff=0.8, midpoints=True, margin=0.02)
     zz = _path(z0, 12, seed)
-    rows = cm.rows(zz, 0.35, 0.1)
+    rows = cm.rows(zz, 0.35 + 0.1 * np.arange(1, len(zz)))
     dist, grad, active, labels = _reference_rows(cm, zz, 0.35, 0.1)
     assert np.array_equal(rows.active, active)
     assert rows.labels == labels

@@ -242,7 +242,7 @@ def test_clearance_rows_match_finite_differences(case: str) -> None:
     rng = np.random.default_rng(11)
     zz = z0 + 0.05 * rng.standard_normal((4, model.n_z))
     zz[0] = z0
-    rows = cm.rows(zz, 0.0, 0.1)
+    rows = cm.rows(zz, 0.0 + 0.1 * np.arange(1, len(zz)))
     assert rows.active.any()
     h = 1e-6
     checked = 0
@@ -292,7 +292,7 @@ def test_midpoint_half_spaces_keep_a_passing_disc_clear() -> None:
     u[:, 0] = 1.0
     pr = MpcProblem(model, MpcSettings(horizon=12), horizon=12)
     zz = pr.rollout(z0, u)
-    rows = cm.rows(zz, 0.0, pr.step)
+    rows = cm.rows(zz, 0.0 + pr.step * np.arange(1, len(zz)))
     mids = rows.active[:, 4:]
     assert mids.any()
     for k in range(12):
@@ -321,7 +321,7 @@ def test_far_stages_skip_the_world_and_low_pairs_under_the_arm_are_dropped() -> 
     far = World(team, TeamGeometry.uniform(3), [CylinderObstacle((50.0, 0.0), 0.3, 2.0)])
     cm = ClearanceModel(far, model, k_pairs=4, cutoff=0.75, midpoints=True)
     zz = np.tile(z0, (5, 1))
-    rows = cm.rows(zz, 0.0, 0.1)
+    rows = cm.rows(zz, 0.0 + 0.1 * np.arange(1, len(zz)))
     assert cm.evaluations == 0
     # only platform-platform pairs (analytic discs) remain; they equal the world's own
     labels = {lab for stage in rows.labels for lab in stage}
@@ -337,7 +337,7 @@ def test_qp_linearised_clearance_is_first_order(bench) -> None:
     world = _world(team)
     cm = ClearanceModel(world, model, s.pairs_per_stage, 3.0, midpoints=s.midpoints)
     zbar, ubar = _guess(pr, z0)
-    rows = cm.rows(zbar, 0.0, pr.step)
+    rows = cm.rows(zbar, 0.0 + pr.step * np.arange(1, len(zbar)))
     qp = pr.qp(z0, zbar, ubar, pr.reference(z0, [1, 0]), rows)
     rc = qp.row_blocks["clearance"]
     w = pr.layout.join(zbar, ubar)

@@ -142,7 +142,7 @@ class Backend(ABC):
         for _ in range(iterations):
             sqp += 1
             t = time.perf_counter()
-            rows = self.clearance.rows(zbar, t0, pr.step)
+            rows = self.clearance.rows(zbar, t0 + pr.stage_times[1:])
             timing["clearance"] += time.perf_counter() - t
             sub = self._subproblem(z0, zbar, ubar, ref, rows, timing)
             total_iter += sub.iterations

@@ -241,8 +241,10 @@ class ClearanceModel:
         """Forget the rows kept for reuse (a new run)."""
         self._cache = {}
 
-    def rows(self, zz: FloatArray, t0: float, step: float) -> ClearanceRows:
-        """Rows for the stage intervals of the predicted states ``zz`` (H+1, n_z) from ``t0`` [s].
+    def rows(self, zz: FloatArray, times: FloatArray) -> ClearanceRows:
+        """Rows for the stage intervals of the predicted states ``zz`` (H+1, n_z); ``times`` (H,)
+        are the absolute times [s] of the stage points ``zz[1:]`` (moving obstacles are taken
+        there; the stage lengths need not be equal).
 
         With ``refresh`` > 1, a point whose rows were computed by the previous call at the same
         time [s] and within ``reuse_radius`` of it (every entry of z) keeps those affine rows
@@ -259,14 +261,14 @@ class ClearanceModel:
             return out
         old, self._cache = self._cache, {}
         pts = np.asarray(zz[1:], dtype=float)
-        times = t0 + (np.arange(h) + 1) * step
+        times = np.asarray(times, dtype=float).reshape(h)
         # the configurations of every stage point and the bounding-circle test, one call each
         qq = np.asarray(self._mapped("q_of_z", h)(pts.T)).reshape(-1, h).T
         near = self._near_all(pts, qq, times)
         discs = self.disc_pair_rows(pts) if self._disc_pairs is not None else None
         stage_cands: list[tuple[FloatArray, FloatArray, list[str]]] = []
         for k in range(h):
-            t = t0 + (k + 1) * step
+            t = float(times[k])
             z = zz[k + 1]
             cand = self._cached_query(old, z, t, k + 1 <= self.fresh_stages, qq[k], bool(near[k]))
             if discs is not None:

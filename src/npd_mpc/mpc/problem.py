@@ -239,6 +239,8 @@ class MpcProblem:
             raise ConfigurationError(
                 f"MPC horizon must be >= 2 and step > 0 s, got {self.horizon}, {self.step}"
             )
+        #: time of each stage point z_0..z_H from the start of the horizon [s] (H+1,)
+        self.stage_times = self.step * np.arange(self.horizon + 1, dtype=float)
         rows = settings.pairs_per_stage * (2 if settings.midpoints else 1)
         self.layout = Layout(model.n_z, model.n_u, self.horizon, rows)
         self._build_functions()

@@ -1,62 +1,41 @@
-"""Scenario files: schema, loading, validation and writing (TOML; units m, rad, s).
+"""The scenario schema: teams, commands, obstacles, strategy tables and :class:`Scenario`
+(pydantic models; units m, rad, s). Reading and writing files lives in :mod:`.io`.
 
-A scenario is a TOML file with top-level ``name``, ``duration`` [s], ``dt`` [s] and
-``control_period`` [s], and the tables ``[team]`` (:class:`TeamSpec`), ``[command]``
-(:class:`CommandSpec`), ``[[obstacles]]`` (:data:`ObstacleSpec`, any number) and ``[strategy]``
-(:data:`StrategySpec`, discriminated on ``kind``). Unknown fields are errors (typos are caught).
-
-:func:`load_scenario` takes a path or the name of a built-in scenario (shipped in
-``npd_mpc/scenarios/``) and raises :class:`~npd_mpc.errors.ScenarioError` with one line that names
-the file, the field (dotted path such as ``team.q0[1]``) and what was expected.
-:meth:`Scenario.model_validate` accepts the same content as a dict (for generated scenarios), and
-:meth:`Scenario.to_toml` writes a file that loads back to an equal scenario.
+A scenario has top-level ``name``, ``duration`` [s], ``dt`` [s] and ``control_period`` [s], and the
+tables ``[team]`` (:class:`TeamSpec`), ``[command]`` (:class:`CommandSpec`), ``[[obstacles]]``
+(:data:`ObstacleSpec`, any number) and ``[strategy]`` (:data:`StrategySpec`, discriminated on
+``kind``). Unknown fields are errors (typos are caught).
 """
 
 from __future__ import annotations
 
-import difflib
 import math
-import sys
-from importlib import resources
-from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
-from pydantic import (
-    AfterValidator,
-    BaseModel,
-    ConfigDict,
-    Field,
-    TypeAdapter,
-    ValidationError,
-    model_validator,
-)
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, model_validator
 
-from .errors import ConfigurationError, GeometryError, ScenarioError
-from .mpc.settings import MpcSettings
-from .team import FloatArray, Team
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
+from ..mpc.settings import MpcSettings
+from ..team import FloatArray, Team
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .geometry import TeamGeometry, World
+    from ..geometry import TeamGeometry, World
 
 __all__ = [
+    "STRATEGY_KINDS",
     "AutoSettings",
+    "BoxSpec",
     "CommandSpec",
+    "CylinderSpec",
     "ObstacleSpec",
     "OffsetSettings",
+    "PolygonSpec",
     "PotentialSettings",
     "ReconfigurationSettings",
     "RobotSpec",
     "Scenario",
     "StrategySpec",
     "TeamSpec",
-    "list_builtin_scenarios",
-    "load_scenario",
     "rotate_scenario",
 ]
 
@@ -298,7 +277,7 @@ class Scenario(_Spec):
 
     def team_geometry(self) -> TeamGeometry:
         """The collision geometry of the team and the grasped object."""
-        from .geometry import ObjectGeometry, RobotGeometry, TeamGeometry
+        from ..geometry import ObjectGeometry, RobotGeometry, TeamGeometry
 
         t = self.team
         base: dict[str, Any] = {
@@ -326,7 +305,7 @@ class Scenario(_Spec):
 
     def build_obstacles(self, only: int | None = None) -> list:
         """The geometry layer's obstacle objects, in file order (just number ``only`` if given)."""
-        from .geometry import BoxObstacle, CylinderObstacle, PolygonObstacle
+        from ..geometry import BoxObstacle, CylinderObstacle, PolygonObstacle
 
         out: list = []
         for o in self.obstacles if only is None else [self.obstacles[only]]:
@@ -343,7 +322,7 @@ class Scenario(_Spec):
 
     def build_world(self, team: Team | None = None) -> World:
         """The :class:`~npd_mpc.geometry.World` (team geometry + obstacles, platform pairs on)."""
-        from .geometry import World
+        from ..geometry import World
 
         return World(team or self.build_team(), self.team_geometry(), self.build_obstacles())
 
@@ -351,6 +330,8 @@ class Scenario(_Spec):
         """A copy whose strategy is ``kind``: that kind's defaults, except for the parameters both
         kinds share (e.g. ``margin``; ``gamma``, ``eps1``, ... between reconfiguration and auto),
         which keep the file's values."""
+        from .io import _strategy_from_dict
+
         if kind == self.strategy.kind:
             return self
         if kind not in STRATEGY_KINDS:
@@ -364,19 +345,10 @@ class Scenario(_Spec):
 
     def to_toml(self) -> str:
         """The scenario as TOML text that :func:`load_scenario` reads back to an equal scenario."""
+        from .io import dump_toml
+
         return dump_toml(self.model_dump(mode="json", exclude_none=True))
 
-
-def _strategy_from_dict(data: dict[str, Any], source: str) -> Any:
-    if data.get("kind") not in STRATEGY_KINDS:
-        raise ScenarioError(
-            f"{source}: unknown strategy kind {data.get('kind')!r}; expected one of "
-            + ", ".join(STRATEGY_KINDS)
-        )
-    try:
-        return _STRATEGY_ADAPTER.validate_python(data)
-    except ValidationError as e:
-        raise ScenarioError(f"{source}: {_describe(e.errors(include_url=False)[0], data)}") from None
 
 
 def rotate_scenario(scenario: Scenario, angle: float, name: str | None = None) -> Scenario:
@@ -406,192 +378,8 @@ def rotate_scenario(scenario: Scenario, angle: float, name: str | None = None) -
             o["vertices"] = [rot(v) for v in o["vertices"]]
     return Scenario.model_validate(data)
 
-
-# ---------------------------------------------------------------------------------- TOML writer
-def _toml_key(k: str) -> str:
-    return k if k.replace("_", "").replace("-", "").isalnum() else '"' + k + '"'
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
-
-
-def _is_table_list(v: Any) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-
-def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
-    """Minimal TOML writer for nested dicts of scalars, arrays, tables and arrays of tables."""
-    lines: list[str] = []
-    for k, v in data.items():
-        if v is None or isinstance(v, dict) or _is_table_list(v):
-            continue
-        lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
-    for k, v in data.items():
-        key = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
-        if isinstance(v, dict):
-            lines += ["", f"[{key}]", dump_toml(v, key).rstrip("\n")]
-        elif _is_table_list(v):
-            for item in v:
-                lines += ["", f"[[{key}]]", dump_toml(item, key).rstrip("\n")]
-    return "\n".join(x for x in lines if x is not None).strip("\n") + "\n"
-
-
-# ---------------------------------------------------------------------------------- loading
-def _builtin_dir() -> Any:
-    return resources.files("npd_mpc") / "scenarios"
-
-
-def list_builtin_scenarios() -> list[str]:
-    """Names of the scenarios shipped with the package (``npd-mpc run NAME`` accepts them)."""
-    return sorted(p.name[:-5] for p in _builtin_dir().iterdir() if p.name.endswith(".toml"))
-
-
-def _loc(loc: tuple[Any, ...]) -> str:
-    """Dotted field path of a pydantic error location, without union tags."""
-    out = ""
-    parent: Any = None
-    for part in loc:
-        if isinstance(part, int):
-            out += f"[{part}]"
-        elif (parent == "strategy" and part in STRATEGY_KINDS) or (
-            isinstance(parent, int) and out.startswith("obstacles") and out.count(".") == 0
-            and part in ("cylinder", "box", "polygon")
-        ) or part.startswith("function-") or part in ("list[...]",):
-            pass
-        else:
-            out += ("." if out else "") + str(part)
-        parent = part
-    return out
-
-
-def _model_at(loc: tuple[Any, ...], data: Any) -> Any:
-    """The model class that owns field ``loc[-1]`` (for spelling suggestions), or None."""
-    if len(loc) == 1:
-        return Scenario
-    head = loc[0]
-    node = data.get(head) if isinstance(data, dict) else None
-    if head == "team":
-        if len(loc) == 2:
-            return TeamSpec
-        return RobotSpec if loc[1] == "robots" else None
-    if head == "command" and len(loc) == 2:
-        return CommandSpec
-    if head == "strategy":
-        kind = node.get("kind") if isinstance(node, dict) else None
-        return _STRATEGY_MODELS.get(str(kind))
-    if head == "obstacles" and isinstance(loc[1], int) and isinstance(node, list):
-        item = node[loc[1]] if loc[1] < len(node) else {}
-        shape = item.get("shape") if isinstance(item, dict) else None
-        return {"cylinder": CylinderSpec, "box": BoxSpec, "polygon": PolygonSpec}.get(str(shape))
-    return None
-
-
 _STRATEGY_MODELS: dict[str, Any] = {
     "potential": PotentialSettings, "offset": OffsetSettings,
     "reconfiguration": ReconfigurationSettings, "auto": AutoSettings,
     "mpc": MpcSettings, "mpc-osqp": MpcSettings, "mpc-ipopt": MpcSettings,
 }
-
-
-def _describe(err: Any, data: Any) -> str:
-    """One human sentence for one pydantic error."""
-    typ, loc, msg = err["type"], tuple(err["loc"]), err["msg"]
-    inp = err.get("input")
-    if typ == "union_tag_invalid":
-        tag = err.get("ctx", {}).get("tag")
-        field = "shape" if loc and loc[0] == "obstacles" else "kind"
-        what = ", ".join(repr(k) for k in (STRATEGY_KINDS if field == "kind"
-                                          else ("cylinder", "box", "polygon")))
-        return f"{_loc(loc)}.{field}: unknown {'strategy kind' if field == 'kind' else 'obstacle shape'} {tag!r}; expected one of {what}"  # noqa: E501
-    if typ == "union_tag_not_found":
-        field = "shape" if loc and loc[0] == "obstacles" else "kind"
-        return f"{_loc(loc)}.{field}: missing; every {'[strategy]' if field == 'kind' else '[[obstacles]]'} table needs a {field}"  # noqa: E501
-    path = _loc(loc)
-    if typ == "missing":
-        return f"{path}: missing required field"
-    if typ == "extra_forbidden":
-        model = _model_at(loc, data)
-        hint = ""
-        if model is not None:
-            close = difflib.get_close_matches(str(loc[-1]), list(model.model_fields), n=1)
-            hint = f" (did you mean {close[0]!r}?)" if close else \
-                f" (allowed: {', '.join(model.model_fields)})"
-        return f"{path}: unknown field{hint}"
-    if msg.startswith("Value error, "):
-        msg = msg[len("Value error, "):]
-    if msg.startswith("@"):  # a model validator naming its field
-        field, msg = msg[1:].split(": ", 1)
-        path = f"{path}.{field}" if path else field
-    shown = repr(inp) if not isinstance(inp, (dict, list)) or len(repr(inp)) < 60 else ""
-    got = f", got {shown}" if shown and typ not in ("value_error",) else ""
-    return f"{path or '(top level)'}: {msg[0].lower() + msg[1:]}{got}"
-
-
-def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
-    """Validate ``data`` as a scenario; raise :class:`ScenarioError` (one line naming ``source``)."""
-    try:
-        sc = Scenario.model_validate(data)
-    except ValidationError as e:
-        errs = e.errors(include_url=False)
-        more = f" (and {len(errs) - 1} more problem{'s' if len(errs) > 2 else ''})" \
-            if len(errs) > 1 else ""
-        raise ScenarioError(f"{source}: {_describe(errs[0], data)}{more}") from None
-    try:
-        sc.build_team()
-    except ConfigurationError as e:
-        raise ScenarioError(f"{source}: team.link_lengths: {e}") from None
-    try:
-        sc.team_geometry()
-    except GeometryError as e:
-        raise ScenarioError(f"{source}: team: {e}") from None
-    for k in range(len(sc.obstacles)):
-        try:
-            Scenario.build_obstacles(sc, only=k)
-        except GeometryError as e:
-            raise ScenarioError(f"{source}: obstacles[{k}]: {e}") from None
-    return sc
-
-
-def load_scenario(path_or_name: str | Path) -> Scenario:
-    """Load and validate a scenario file, or a built-in scenario by name.
-
-    Raises :class:`~npd_mpc.errors.ScenarioError` with one line naming the file, the field and
-    what was expected.
-    """
-    p = Path(path_or_name)
-    if p.is_file():
-        source, text = str(p), None
-    else:
-        name = str(path_or_name)
-        builtin = _builtin_dir() / f"{name.removesuffix('.toml')}.toml"
-        if "/" not in name and builtin.is_file():
-            source, text = f"<built-in {name.removesuffix('.toml')}>", builtin.read_text()
-        else:
-            raise ScenarioError(
-                f"{path_or_name}: no such scenario file or built-in scenario; built-ins: "
-                + ", ".join(list_builtin_scenarios())
-            )
-    try:
-        if text is None:
-            text = p.read_text(encoding="utf-8")
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ScenarioError(f"{source}: TOML syntax error: {e}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise ScenarioError(f"{source}: cannot read the file: {e}") from None
-    return scenario_from_dict(data, source)

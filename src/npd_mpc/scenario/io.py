@@ -1,0 +1,238 @@
+"""Scenario files: reading (TOML, with one-line errors that name the file and the field),
+writing, and the built-in scenarios shipped in ``npd_mpc/scenarios/``.
+
+:func:`load_scenario` takes a path or the name of a built-in scenario and raises
+:class:`~npd_mpc.errors.ScenarioError` with one line that names the file, the field (dotted path
+such as ``team.q0[1]``) and what was expected. :func:`scenario_from_dict` validates the same
+content as a dict (for generated scenarios), and :meth:`Scenario.to_toml` writes a file that
+loads back to an equal scenario.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import sys
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from pydantic import ValidationError
+
+from ..errors import ConfigurationError, GeometryError, ScenarioError
+from .schema import (
+    _STRATEGY_ADAPTER,
+    _STRATEGY_MODELS,
+    STRATEGY_KINDS,
+    BoxSpec,
+    CommandSpec,
+    CylinderSpec,
+    PolygonSpec,
+    RobotSpec,
+    Scenario,
+    TeamSpec,
+)
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["dump_toml", "list_builtin_scenarios", "load_scenario", "scenario_from_dict"]
+
+
+# ---------------------------------------------------------------------------------- TOML writer
+def _toml_key(k: str) -> str:
+    return k if k.replace("_", "").replace("-", "").isalnum() else '"' + k + '"'
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _is_table_list(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
+    """Minimal TOML writer for nested dicts of scalars, arrays, tables and arrays of tables."""
+    lines: list[str] = []
+    for k, v in data.items():
+        if v is None or isinstance(v, dict) or _is_table_list(v):
+            continue
+        lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+    for k, v in data.items():
+        key = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
+        if isinstance(v, dict):
+            lines += ["", f"[{key}]", dump_toml(v, key).rstrip("\n")]
+        elif _is_table_list(v):
+            for item in v:
+                lines += ["", f"[[{key}]]", dump_toml(item, key).rstrip("\n")]
+    return "\n".join(x for x in lines if x is not None).strip("\n") + "\n"
+
+
+def _strategy_from_dict(data: dict[str, Any], source: str) -> Any:
+    if data.get("kind") not in STRATEGY_KINDS:
+        raise ScenarioError(
+            f"{source}: unknown strategy kind {data.get('kind')!r}; expected one of "
+            + ", ".join(STRATEGY_KINDS)
+        )
+    try:
+        return _STRATEGY_ADAPTER.validate_python(data)
+    except ValidationError as e:
+        raise ScenarioError(f"{source}: {_describe(e.errors(include_url=False)[0], data)}") from None
+
+
+# ---------------------------------------------------------------------------------- loading
+def _builtin_dir() -> Any:
+    return resources.files("npd_mpc") / "scenarios"
+
+
+def list_builtin_scenarios() -> list[str]:
+    """Names of the scenarios shipped with the package (``npd-mpc run NAME`` accepts them)."""
+    return sorted(p.name[:-5] for p in _builtin_dir().iterdir() if p.name.endswith(".toml"))
+
+
+def _loc(loc: tuple[Any, ...]) -> str:
+    """Dotted field path of a pydantic error location, without union tags."""
+    out = ""
+    parent: Any = None
+    for part in loc:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        elif (parent == "strategy" and part in STRATEGY_KINDS) or (
+            isinstance(parent, int) and out.startswith("obstacles") and out.count(".") == 0
+            and part in ("cylinder", "box", "polygon")
+        ) or part.startswith("function-") or part in ("list[...]",):
+            pass
+        else:
+            out += ("." if out else "") + str(part)
+        parent = part
+    return out
+
+
+def _model_at(loc: tuple[Any, ...], data: Any) -> Any:
+    """The model class that owns field ``loc[-1]`` (for spelling suggestions), or None."""
+    if len(loc) == 1:
+        return Scenario
+    head = loc[0]
+    node = data.get(head) if isinstance(data, dict) else None
+    if head == "team":
+        if len(loc) == 2:
+            return TeamSpec
+        return RobotSpec if loc[1] == "robots" else None
+    if head == "command" and len(loc) == 2:
+        return CommandSpec
+    if head == "strategy":
+        kind = node.get("kind") if isinstance(node, dict) else None
+        return _STRATEGY_MODELS.get(str(kind))
+    if head == "obstacles" and isinstance(loc[1], int) and isinstance(node, list):
+        item = node[loc[1]] if loc[1] < len(node) else {}
+        shape = item.get("shape") if isinstance(item, dict) else None
+        return {"cylinder": CylinderSpec, "box": BoxSpec, "polygon": PolygonSpec}.get(str(shape))
+    return None
+
+
+
+
+def _describe(err: Any, data: Any) -> str:
+    """One human sentence for one pydantic error."""
+    typ, loc, msg = err["type"], tuple(err["loc"]), err["msg"]
+    inp = err.get("input")
+    if typ == "union_tag_invalid":
+        tag = err.get("ctx", {}).get("tag")
+        field = "shape" if loc and loc[0] == "obstacles" else "kind"
+        what = ", ".join(repr(k) for k in (STRATEGY_KINDS if field == "kind"
+                                          else ("cylinder", "box", "polygon")))
+        return f"{_loc(loc)}.{field}: unknown {'strategy kind' if field == 'kind' else 'obstacle shape'} {tag!r}; expected one of {what}"  # noqa: E501
+    if typ == "union_tag_not_found":
+        field = "shape" if loc and loc[0] == "obstacles" else "kind"
+        return f"{_loc(loc)}.{field}: missing; every {'[strategy]' if field == 'kind' else '[[obstacles]]'} table needs a {field}"  # noqa: E501
+    path = _loc(loc)
+    if typ == "missing":
+        return f"{path}: missing required field"
+    if typ == "extra_forbidden":
+        model = _model_at(loc, data)
+        hint = ""
+        if model is not None:
+            close = difflib.get_close_matches(str(loc[-1]), list(model.model_fields), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else \
+                f" (allowed: {', '.join(model.model_fields)})"
+        return f"{path}: unknown field{hint}"
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, "):]
+    if msg.startswith("@"):  # a model validator naming its field
+        field, msg = msg[1:].split(": ", 1)
+        path = f"{path}.{field}" if path else field
+    shown = repr(inp) if not isinstance(inp, (dict, list)) or len(repr(inp)) < 60 else ""
+    got = f", got {shown}" if shown and typ not in ("value_error",) else ""
+    return f"{path or '(top level)'}: {msg[0].lower() + msg[1:]}{got}"
+
+
+def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
+    """Validate ``data`` as a scenario; raise :class:`ScenarioError` (one line naming ``source``)."""
+    try:
+        sc = Scenario.model_validate(data)
+    except ValidationError as e:
+        errs = e.errors(include_url=False)
+        more = f" (and {len(errs) - 1} more problem{'s' if len(errs) > 2 else ''})" \
+            if len(errs) > 1 else ""
+        raise ScenarioError(f"{source}: {_describe(errs[0], data)}{more}") from None
+    try:
+        sc.build_team()
+    except ConfigurationError as e:
+        raise ScenarioError(f"{source}: team.link_lengths: {e}") from None
+    try:
+        sc.team_geometry()
+    except GeometryError as e:
+        raise ScenarioError(f"{source}: team: {e}") from None
+    for k in range(len(sc.obstacles)):
+        try:
+            Scenario.build_obstacles(sc, only=k)
+        except GeometryError as e:
+            raise ScenarioError(f"{source}: obstacles[{k}]: {e}") from None
+    return sc
+
+
+def load_scenario(path_or_name: str | Path) -> Scenario:
+    """Load and validate a scenario file, or a built-in scenario by name.
+
+    Raises :class:`~npd_mpc.errors.ScenarioError` with one line naming the file, the field and
+    what was expected.
+    """
+    p = Path(path_or_name)
+    if p.is_file():
+        source, text = str(p), None
+    else:
+        name = str(path_or_name)
+        builtin = _builtin_dir() / f"{name.removesuffix('.toml')}.toml"
+        if "/" not in name and builtin.is_file():
+            source, text = f"<built-in {name.removesuffix('.toml')}>", builtin.read_text()
+        else:
+            raise ScenarioError(
+                f"{path_or_name}: no such scenario file or built-in scenario; built-ins: "
+                + ", ".join(list_builtin_scenarios())
+            )
+    try:
+        if text is None:
+            text = p.read_text(encoding="utf-8")
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{source}: TOML syntax error: {e}") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ScenarioError(f"{source}: cannot read the file: {e}") from None
+    return scenario_from_dict(data, source)
