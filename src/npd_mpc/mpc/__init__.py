@@ -1,10 +1,13 @@
-"""MPC over the reduced locked-mode dynamics with OSQP (SQP/RTI) and IPOPT backends.
+"""Guided MPC over the reduced locked-mode dynamics with OSQP (SQP/RTI) and IPOPT backends.
 
 Modules: :mod:`.settings` (the ``[strategy]`` table), :mod:`.problem` (horizon, cost, linearised
-dynamics and constraints, the QP matrices — no solver), :mod:`.clearance` (linearised geometry
-clearances over the horizon), :mod:`.backend` (per-solve result, outer loop), :mod:`.osqp_` and
-:mod:`.casadi_` (the two backends), :mod:`.controller` (closed loop with fallbacks),
-:mod:`.plan` (offline long-horizon planning).
+dynamics and constraints, the QP matrices — no solver), :mod:`.references` (what one candidate
+tracks: a route with contouring weights, posture targets of the reconfiguration),
+:mod:`.clearance` (linearised geometry clearances over the horizon), :mod:`.backend` (per-solve
+result, outer loop), :mod:`.osqp_` and :mod:`.casadi_` (the two backends), :mod:`.candidates`
+(one local MPC per route candidate and the choice between them), :mod:`.controller` (closed loop
+with guidance, fallbacks and the safe stop), :mod:`.plan` (offline long-horizon planning). The
+route candidates come from :mod:`npd_mpc.guidance`.
 
 ``build_mpc_controller(scenario, solver)`` is the entry point used by the strategies layer.
 The heavier classes are imported lazily (``npd_mpc.mpc.MpcProblem`` etc. still work), so that
@@ -22,7 +25,7 @@ if TYPE_CHECKING:  # pragma: no cover
     from .backend import SolveResult
     from .casadi_ import IpoptBackend
     from .clearance import ClearanceModel
-    from .controller import MpcController
+    from .controller import MpcController, MpcPrediction
     from .osqp_ import OsqpBackend
     from .plan import PlanOutcome, plan_scenario
     from .problem import ClearanceRows, MpcProblem, QpData, Reference
@@ -32,6 +35,7 @@ __all__ = [
     "ClearanceRows",
     "IpoptBackend",
     "MpcController",
+    "MpcPrediction",
     "MpcProblem",
     "MpcSettings",
     "OsqpBackend",
@@ -48,6 +52,7 @@ _LAZY = {
     "ClearanceRows": "problem",
     "IpoptBackend": "casadi_",
     "MpcController": "controller",
+    "MpcPrediction": "controller",
     "MpcProblem": "problem",
     "OsqpBackend": "osqp_",
     "PlanOutcome": "plan",

@@ -20,7 +20,7 @@ from ..team import FloatArray
 from .clearance import ClearanceModel
 from .problem import ClearanceRows, MpcProblem, Reference
 
-__all__ = ["Backend", "SolveResult", "Subsolution"]
+__all__ = ["Backend", "SolveResult", "Subsolution", "stage_index"]
 
 #: Statuses a solve can end with. ``solved`` and ``inaccurate`` give a usable plan.
 OK_STATUSES = ("solved", "inaccurate")
@@ -87,6 +87,18 @@ class SolveResult:
             "t_solve_ms": 1e3 * self.t_solve,
             "detail": self.detail,
         }
+
+
+def stage_index(shift: int | np.ndarray, stages: int, horizon: int) -> np.ndarray:
+    """For a block of ``stages`` per-stage entries (``horizon`` or ``horizon + 1``), the old
+    stage each new stage takes its warm start from: ``shift`` is a number of stages (a uniform
+    grid) or the (H,) map of :func:`npd_mpc.mpc.candidates.problem_shift`; clamped at the end."""
+    if np.ndim(shift) == 0:
+        return np.minimum(np.arange(stages) + int(shift), stages - 1)
+    idx = np.asarray(shift, dtype=np.int64).reshape(horizon)
+    if stages == horizon + 1:
+        idx = np.concatenate([idx, [horizon]])
+    return np.minimum(idx[:stages], stages - 1)
 
 
 def _finite(x: float) -> float | None:

@@ -18,9 +18,10 @@ import casadi as ca
 import numpy as np
 
 from ..team import FloatArray
-from .backend import Backend, Subsolution
+from .backend import Backend, Subsolution, stage_index
 from .clearance import ClearanceModel
 from .problem import INF, ClearanceRows, MpcProblem, Reference
+from .problem import _has_guidance as _guided
 
 __all__ = ["IpoptBackend"]
 
@@ -51,8 +52,15 @@ class IpoptBackend(Backend):
         zs = [w[lay.z(k)] for k in range(h + 1)]
         us = [w[lay.u(k)] for k in range(h)]
         ss = w[lay.s0 :]
-        p_dm = ca.DM(pr.hessian())
-        obj = 0.5 * ca.bilin(p_dm, w, w) + ca.dot(qv, w)
+        # the cost Hessian's nonzeros (upper triangle, pattern ``problem.P_pattern``) are
+        # parameters: the guided references change them per solve
+        pat = pr.P_pattern.tocoo()
+        pv = ca.SX.sym("pv", pat.nnz)
+        self._p_order = _csc_order(pr.P_pattern)
+        rows, cols = pat.row[self._p_order], pat.col[self._p_order]
+        half = np.where(rows == cols, 0.5, 1.0)
+        quad = ca.dot(pv, ca.DM(half) * w[rows.tolist()] * w[cols.tolist()])
+        obj = quad + ca.dot(qv, w)
         rk4 = pr.model.sym["rk4"]
         dyn, xs, rates, clear = [], [], [], []
         for k in range(h):
@@ -86,7 +94,7 @@ class IpoptBackend(Backend):
                 "warm_start_init_point": "no",
             },
         }
-        nlp = {"x": w, "p": ca.vertcat(qv, grad), "f": obj, "g": g}
+        nlp = {"x": w, "p": ca.vertcat(pv, qv, grad), "f": obj, "g": g}
         self.solver = ca.nlpsol("mpc_ipopt", "ipopt", nlp, opts)
         warm = dict(opts)
         warm["ipopt"] = dict(opts["ipopt"])
@@ -110,9 +118,10 @@ class IpoptBackend(Backend):
         """Forget the warm start."""
         self._x = self._lam_g = self._lam_x = None
 
-    def shift_duals(self, m: int) -> None:
-        """Shift the stored multipliers by ``m`` stages (the primal guess is passed per solve)."""
-        if self._lam_g is None or m <= 0:
+    def shift_duals(self, m: int | np.ndarray) -> None:
+        """Shift the stored multipliers by ``m`` stages, or by the stage map ``m`` (H,) (the
+        primal guess is passed per solve; see :func:`~npd_mpc.mpc.backend.stage_index`)."""
+        if self._lam_g is None or (np.ndim(m) == 0 and int(m) <= 0):
             return
         pr = self.problem
         lay = pr.layout
@@ -120,9 +129,7 @@ class IpoptBackend(Backend):
         per = {"dynamics": lay.n_z, "arm_x": pr.n, "rates": 4 * pr.n, "clearance": lay.k_pairs}
         for name, sl in self._g_blocks.items():
             seg = self._lam_g[sl].reshape(h, per[name])
-            mm = min(m, h)
-            seg[: h - mm] = seg[mm:].copy()
-            seg[h - mm :] = seg[h - 1]
+            seg[:] = seg[stage_index(m, h, h)]
         if self._lam_x is not None:
             lx = self._lam_x
             for start, stages, width in (
@@ -131,9 +138,7 @@ class IpoptBackend(Backend):
                 (lay.s0, h, lay.k_pairs),
             ):
                 seg = lx[start : start + stages * width].reshape(stages, width)
-                mm = min(m, stages)
-                seg[: stages - mm] = seg[mm:].copy()
-                seg[stages - mm :] = seg[stages - 1]
+                seg[:] = seg[stage_index(m, stages, h)]
 
     def _bounds(
         self, z0: FloatArray, zbar: FloatArray, ubar: FloatArray
@@ -174,7 +179,8 @@ class IpoptBackend(Backend):
         grad = np.where(rows.active[:, :, None], rows.grad, 0.0)
         lo_c = s.margin + s.sample_backoff - rows.constant(zbar)
         lo_c = np.where(rows.active, lo_c, -INF)
-        p = np.concatenate([pr.q_vector(ref), grad.ravel()])
+        p_vals = pr.cost_matrix(ref).data if _guided(ref) else pr.P.data
+        p = np.concatenate([p_vals, pr.q_vector(ref), grad.ravel()])
         lbx, ubx = self._bounds(z0.copy(), zbar.copy(), ubar)
         lbg = np.concatenate([self._lbg_fixed, lo_c.ravel()])
         ubg = np.concatenate([self._ubg_fixed, np.full(lo_c.size, INF)])
@@ -223,3 +229,14 @@ class IpoptBackend(Backend):
         self.reset()
         return Subsolution("failed" if status != "infeasible" else status, None, iters, viol,
                            f"IPOPT: {raw}")
+
+
+def _csc_order(m: Any) -> np.ndarray:
+    """Permutation taking ``m.tocoo()``'s entries to ``m.data``'s (CSC) order."""
+    coo = m.tocoo()
+    key = coo.col.astype(np.int64) * m.shape[0] + coo.row
+    csc_rows = m.indices
+    csc_cols = np.repeat(np.arange(m.shape[1]), np.diff(m.indptr))
+    want = csc_cols.astype(np.int64) * m.shape[0] + csc_rows
+    pos = {int(k): i for i, k in enumerate(key)}
+    return np.array([pos[int(k)] for k in want], dtype=np.int64)

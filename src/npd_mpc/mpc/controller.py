@@ -16,23 +16,34 @@ blocked path) ends the run in a recorded safe stop (``done``).
 
 from __future__ import annotations
 
+import copy
 import math
 import time
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..errors import ConfigurationError
+from ..errors import ConfigurationError, InfeasibleError
 from ..reduced import ReducedModel
 from ..simulate import Controller
 from ..team import FloatArray, Team
 from .backend import Backend, SolveResult
+from .candidates import (
+    SLACK_PENALTY,
+    Candidate,
+    Chooser,
+    RouteLog,
+    planned_progress,
+    problem_shift,
+)
 from .clearance import ClearanceModel
-from .problem import MpcProblem
+from .problem import MpcProblem, Reference
+from .references import posture_targets, route_reference, route_speed
 from .settings import MpcSettings
 
-__all__ = ["MpcController", "build_mpc_controller", "make_backend"]
+__all__ = ["MpcController", "MpcPrediction", "build_mpc_controller", "make_backend"]
 
 SOLVERS = ("osqp", "ipopt")
 
@@ -64,14 +75,23 @@ def _solver_name(solver: str | None, settings: MpcSettings) -> str:
 
 
 class MpcController(Controller):
-    """Receding-horizon MPC over the locked modes.
+    """Receding-horizon MPC over the locked modes, guided by route candidates.
 
     Parameters
     ----------
     team: the team. settings: the [strategy] table. world: obstacles (None: free space).
     velocity: commanded object velocity (2,) [m/s].
     goal, waypoints: optional object-centre targets [m] (waypoints first, then the goal).
+    duration: how long the command lasts [s] (the guidance layer plans to the end of the
+        commanded travel; default 60 s).
     solver: 'osqp' or 'ipopt' (default: ``settings.solver``).
+
+    With ``settings.guided`` (default) the guidance layer (:mod:`npd_mpc.guidance`) proposes
+    routes in distinct homotopy classes and, when the analytic feasibility test says internal
+    reconfiguration suffices, the "stay on the line" candidate with its posture targets; one
+    local MPC per candidate is solved (the active one every solve, one other in turn), and the
+    best usable one is applied (:class:`~npd_mpc.mpc.candidates.Chooser`). Without guidance,
+    or when no route is usable, the MPC tracks the commanded velocity ("free").
     """
 
     def __init__(
@@ -83,23 +103,29 @@ class MpcController(Controller):
         *,
         goal: ArrayLike | None = None,
         waypoints: ArrayLike | None = None,
+        duration: float | None = None,
         solver: str | None = None,
     ) -> None:
         self.team = team
         self.settings = settings
         self.world = world
         self.velocity = np.asarray(velocity, dtype=float).reshape(2)
+        self.speed = float(np.hypot(*self.velocity))
         targets = ([] if waypoints is None else
                    list(np.asarray(waypoints, dtype=float).reshape(-1, 2)))
         if goal is not None:
             targets.append(np.asarray(goal, float).reshape(2))
         self.targets = targets
+        self.goal = None if goal is None else np.asarray(goal, float).reshape(2)
+        self.waypoints = None if waypoints is None else np.asarray(waypoints, float).reshape(-1, 2)
+        self.duration = 60.0 if duration is None else float(duration)
         self.solver = _solver_name(solver, settings)
         self.name = f"mpc-{self.solver}"
         self.model: ReducedModel | None = None
         self._q0: FloatArray | None = None
         self.problem: MpcProblem | None = None
-        self.backend: Backend | None = None
+        self.backend: Backend | None = None  # the template; every candidate has a clone
+        self.guidance: Any = None
         self._reset_state()
 
     # ------------------------------------------------------------------ state
@@ -125,10 +151,21 @@ class MpcController(Controller):
         self.failures: dict[str, int] = {}
         self.recoveries = 0
         self.safe_stop_reason = ""
+        self.candidates: list[Candidate] = []
+        self.active: Candidate | None = None
+        self._turn = 0
+        self._last_replan = -math.inf
+        self.route_log = RouteLog()
+        self.guidance_ms: list[float] = []
+        self.prediction: MpcPrediction | None = None
+        self._x_sign: FloatArray | None = None
+        self._now = 0.0
+        self._t0 = 0.0
 
     def reset(self, t0: float, q0: FloatArray) -> None:
-        """Fix the grasp from ``q0`` and build the problem and backend (once per grasp)."""
-        model, _ = ReducedModel.from_q(self.team, q0)
+        """Fix the grasp from ``q0``, build the problem and backend (once per grasp) and the
+        guidance; plan the first routes."""
+        model, z0 = ReducedModel.from_q(self.team, q0)
         if self.model is None or not np.allclose(model.offsets, self.model.offsets, atol=1e-12):
             self.model = model
             self.problem = MpcProblem(model, self.settings)
@@ -139,12 +176,166 @@ class MpcController(Controller):
                 self.settings.fresh_stages, self.settings.reuse_radius,
             )
             self.backend = make_backend(self.solver, self.problem, clear)
-        assert self.backend is not None
+            self.guidance = None
+        assert self.backend is not None and self.problem is not None
         self.backend.reset()
         self.backend.clearance.reset()
         self._q0 = np.asarray(q0, dtype=float).copy()
         self._reset_state()
-        self._plan_t = t0
+        self._plan_t = self._t0 = t0
+        x0 = self.problem.arm_x(z0)
+        bad = np.flatnonzero(np.abs(x0) < _SINGULAR_X)
+        if bad.size:
+            i = int(bad[0])
+            raise InfeasibleError(
+                f"robot {i + 1} starts with its end-effector at X = {x0[i]:.2e} m in its body "
+                "frame, at the singularity X = 0 of the object modes: the MPC cannot move the "
+                f"object from there; start with |X| >= mu = {self.settings.mu} m"
+            )
+        self._x_sign = np.where(x0 < 0.0, -1.0, 1.0)
+        self.candidates = [self._new_candidate("free", "free")]
+        self._now = t0
+        if self.settings.guided and self.world is not None and len(self.world.obstacles):
+            self._replan(t0, np.asarray(q0, dtype=float), force=True)
+        else:
+            self._warm_up(self.candidates, z0, t0)
+
+    # ------------------------------------------------------------------ candidates
+    def _new_candidate(self, label: str, kind: str, route: Any = None) -> Candidate:
+        assert self.backend is not None
+        backend = self.backend if not self.candidates else _clone(self.backend)
+        return Candidate(label=label, kind=kind, backend=backend, route=route)
+
+    def _make_guidance(self) -> Any:
+        from ..guidance import Guidance
+
+        s = self.settings
+        params = {"mu": s.mu, "margin": s.margin}
+        return Guidance(self.team, self.world, getattr(s, "guidance", None), margin=s.margin,
+                        velocity=self.velocity, duration=self.duration, goal=self.goal,
+                        waypoints=self.waypoints, feasibility_params=params)
+
+    def _replan(self, t: float, q: FloatArray, force: bool = False) -> None:
+        """Ask the guidance layer for routes; keep the candidates (and their warm starts) whose
+        route label survives, add new ones, drop the rest — except the free one and the active
+        one, which stays as long as its own MPC finds it usable (the analytic test behind the
+        line candidate is sufficient, not necessary: re-run mid-manoeuvre it may say no)."""
+        if not force and t - self._last_replan < self.settings.replan_period - 1e-9:
+            return
+        if self.guidance is None:
+            self.guidance = self._make_guidance()
+        t_start = time.perf_counter()
+        plan = self.guidance.plan(q, t)
+        self._last_replan = t
+        old = {c.label: c for c in self.candidates}
+        kept: list[Candidate] = []
+        for route in plan.routes:
+            c = old.pop(route.label, None)
+            if c is None:
+                c = self._new_candidate(route.label, route.kind, route)
+            elif c is self.active and c.kind == "line":
+                kept.append(c)  # keep the line and its posture targets as first planned
+                continue
+            c.route, c.kind = route, route.kind
+            c.speed = route_speed(route, self.speed, self.settings)
+            c.posture = (posture_targets(route, self._q0, self.settings, self._t0)
+                         if route.kind == "line" and self._q0 is not None else None)
+            kept.append(c)
+        if self.active is not None and self.active.label in old:
+            kept.append(old.pop(self.active.label))  # withdrawn, but kept while usable
+        kept.append(old.pop("free", None) or self._new_candidate("free", "free"))
+        fresh = [c for c in kept if c.evaluations == 0]
+        self.candidates = kept
+        assert self.model is not None
+        self._warm_up(fresh, self.model.z_from_q(q), t)
+        self.guidance_ms.append(1e3 * (time.perf_counter() - t_start))
+
+    def _warm_up(self, fresh: list[Candidate], z: FloatArray, t: float) -> None:
+        """Solve each new candidate once, so that its solver set-up (allocation, first
+        factorisation) happens here, outside the control steps; the plan is kept as its warm
+        start only."""
+        target = self._target(z[:2])
+        for c in fresh:
+            self._solve(c, z, t, target)
+
+    def _reference(self, c: Candidate, z: FloatArray, target: FloatArray | None) -> Reference:
+        pr, s = self.problem, self.settings
+        assert pr is not None and self._x_sign is not None
+        sign, lower = self._x_sign, np.minimum(s.mu, np.abs(pr.arm_x(z)) - 1e-3)
+        if c.route is None:
+            ref = pr.reference(z, self.velocity, self._u_prev, target, self._heading)
+        else:
+            w_c = s.w_line_contour if c.kind == "line" else s.w_contour
+            ref = route_reference(
+                pr, z, self._now, c.route, c.speed, self._u_prev, w_contour=w_c, w_lag=s.w_lag,
+                x_sign=sign, x_lower=lower, end="stop" if self.targets else "continue",
+                posture=c.posture,
+            )
+        ref.x_sign, ref.x_lower = sign, lower
+        return ref
+
+    def _solve(self, c: Candidate, z: FloatArray, t: float, target: FloatArray | None) -> None:
+        """Solve candidate ``c`` from (z, t) and score it."""
+        pr, s = self.problem, self.settings
+        assert pr is not None
+        ref = self._reference(c, z, target)
+        default = np.zeros((pr.horizon, self.team.n_u))
+        default[:, :2] = ref.v_ref
+        ubar = c.guess(t, pr, default)
+        shift = getattr(c.backend, "shift_duals", None)
+        if shift is not None and c.plan_u is not None:
+            shift(problem_shift(pr, t - c.plan_t))
+        try:
+            zbar = pr.rollout(z, ubar)
+            if not np.all(np.isfinite(zbar)):
+                raise FloatingPointError("non-finite rollout")
+            iters = s.ipopt_outer if self.solver == "ipopt" else s.sqp_iterations
+            res = c.backend.solve(z, t, ref, zbar, ubar, iters, s.tolerance)
+        except Exception as e:  # a failed solve never ends the run
+            res = SolveResult(
+                "failed", None, None, 0, 0, math.inf, math.inf, math.inf, math.nan, 0.0, 0.0, 0.0,
+                detail=f"{type(e).__name__}: {e}",
+            )
+        c.result, c.ref = res, ref
+        c.evaluations += 1
+        ok = res.ok and res.slack <= s.max_violation
+        progress = planned_progress(pr, res.u, ref.v_ref) if ok else 0.0  # type: ignore[arg-type]
+        c.usable = ok and (progress >= s.blocked_progress or c.kind == "free")
+        if ok:
+            c.plan_u, c.plan_z, c.plan_t = res.u, res.z, t
+        c.score = self._score(c, res, ref) if c.usable else math.inf
+
+    def _score(self, c: Candidate, res: SolveResult, ref: Reference) -> float:
+        """Estimated arrival time [s] at the end of the candidate's route from the plan's last
+        state, plus SLACK_PENALTY per metre of slack."""
+        pr = self.problem
+        assert pr is not None and res.z is not None
+        t_h = float(pr.stage_times[-1])
+        slack = SLACK_PENALTY * max(res.slack, 0.0)
+        if c.route is None:
+            return math.inf  # "free" only when nothing else is usable
+        s_h = float(np.asarray(c.route.project(res.z[-1, :2])).reshape(()))
+        rest = max(float(c.route.length) - s_h, 0.0)
+        return t_h + rest / max(c.speed, 1e-6) + slack
+
+    def _schedule(self) -> list[Candidate]:
+        """The candidates to solve now: all when none is active (or the active one was not
+        usable last time); else the active one, plus one other in turn unless the active one is
+        the usable line candidate."""
+        act = self.active
+        if act is None or act not in self.candidates or not act.usable:
+            return list(self.candidates)
+        out = [act]
+        if act.kind == "line" or self.settings.candidates_per_step < 2:
+            return out
+        others = [c for c in self.candidates if c is not act and c.kind != "free"]
+        for _ in range(self.settings.candidates_per_step - 1):
+            if not others:
+                break
+            self._turn = (self._turn + 1) % len(others)
+            if others[self._turn] not in out:
+                out.append(others[self._turn])
+        return out
 
     # ------------------------------------------------------------------ helpers
     def _target(self, pc: FloatArray) -> FloatArray | None:
@@ -155,23 +346,9 @@ class MpcController(Controller):
             self._target_idx += 1
         return self.targets[self._target_idx] if self.targets else None
 
-    def _guess(self, t: float) -> FloatArray:
-        h, nu = self.problem.horizon, self.team.n_u  # type: ignore[union-attr]
-        if self._plan_u is None:
-            u = np.zeros((h, nu))
-            u[:, :2] = self.velocity
-            return u
-        # the previous plan's inputs at the new stage times (linear between its stages, so a
-        # control period shorter than the prediction step shifts by a fraction of a stage)
-        m = (t - self._plan_t) / self.problem.step  # type: ignore[union-attr]
-        pos = np.clip(m + np.arange(h), 0.0, h - 1.0)
-        i0 = np.floor(pos + 1e-9).astype(int)
-        i1 = np.minimum(i0 + 1, h - 1)
-        f = np.clip(pos - i0, 0.0, 1.0)[:, None]
-        return (1.0 - f) * self._plan_u[i0] + f * self._plan_u[i1]
-
-    def _shift_count(self, t: float) -> int:
-        return int(np.floor((t - self._plan_t) / self.problem.step + 0.5))  # type: ignore[union-attr]
+    def _shifted_plan(self, t: float) -> FloatArray:
+        assert self.problem is not None and self._plan_u is not None
+        return self._plan_u[problem_shift(self.problem, t - self._plan_t)]
 
     # ------------------------------------------------------------------ the step
     def _held_input(self, t: float) -> FloatArray | None:
@@ -179,12 +356,12 @@ class MpcController(Controller):
         call solved successfully and less than ``solve_period`` has passed), else None."""
         if self._plan_u is None or self._fallback_steps or self._last_mode != "plan":
             return None
-        step = self.settings.step
-        period = self.settings.solve_period or step
+        assert self.problem is not None
+        period = self.settings.solve_period or self.problem.step
         elapsed = t - self._plan_t
         if elapsed >= period - 1e-9:
             return None
-        return self._plan_u[min(int(elapsed / step + 1e-9), len(self._plan_u) - 1)].copy()
+        return self._shifted_plan(t)[0].copy()
 
     def __call__(self, t: float, q: FloatArray) -> FloatArray:
         if self.model is None or self.problem is None or self.backend is None:
@@ -195,60 +372,63 @@ class MpcController(Controller):
             self.applied.append(held.copy())
             self._info = {"mode": "hold"}
             return held
+        pr, s = self.problem, self.settings
+        assert pr is not None and self.model is not None
+        self._now = t
+        if self.settings.guided and self.guidance is not None:
+            self._replan(t, q)  # timed separately (guidance_time_ms)
         t_call = time.perf_counter()
-        pr, be, s = self.problem, self.backend, self.settings
-        assert pr is not None and be is not None and self.model is not None
         z = self.model.z_from_q(q)
         target = self._target(z[:2])
         if target is not None:
             d = target - z[:2]
             if np.hypot(*d) > 0.5:  # far enough for a stable travel direction [m]
                 self._heading = float(np.arctan2(d[1], d[0]))
-        ref = pr.reference(z, self.velocity, self._u_prev, target, self._heading)
-        ubar = self._guess(t)
-        shift = getattr(be, "shift_duals", None)
-        if shift is not None:
-            shift(self._shift_count(t))
-        try:
-            zbar = pr.rollout(z, ubar)
-            if not np.all(np.isfinite(zbar)):
-                raise FloatingPointError("non-finite rollout")
-            iters = s.ipopt_outer if self.solver == "ipopt" else s.sqp_iterations
-            res = be.solve(z, t, ref, zbar, ubar, iters, s.tolerance)
-        except Exception as e:  # a failed solve never ends the run
-            res = SolveResult(
-                "failed", None, None, 0, 0, math.inf, math.inf, math.inf, math.nan, 0.0, 0.0, 0.0,
-                detail=f"{type(e).__name__}: {e}",
-            )
-        ok = res.ok and res.slack <= s.max_violation
+        evaluated = self._schedule()
+        for c in evaluated:
+            self._solve(c, z, t, target)
+        chosen, why = Chooser(s.switch_margin, s.switch_confirm).choose(
+            self.active, evaluated, self.candidates)
+        if chosen is None and len(evaluated) < len(self.candidates):
+            rest = [c for c in self.candidates if c not in evaluated]
+            for c in rest:  # the active one failed: try every other candidate now
+                self._solve(c, z, t, target)
+            evaluated += rest
+            chosen, why = Chooser(s.switch_margin, s.switch_confirm).choose(
+                self.active, evaluated, self.candidates)
+        res = (chosen or self.active or self.candidates[0]).result
+        assert res is not None
         mode = "plan"
-        if ok:
+        if chosen is not None:
             if self._fallback_steps:
                 self.recoveries += 1
             self._fallback_steps = 0
-            self._plan_u = res.u
-            self._plan_t = t
-            u = res.u[0].copy()  # type: ignore[index]
+            self.active = chosen
+            self._plan_u, self._plan_t = chosen.plan_u, t
+            u = chosen.plan_u[0].copy()  # type: ignore[index]
+            self.route_log.apply(chosen.label, t, why)
+            self._set_prediction(chosen, t)
         else:
-            key = res.status if res.status != "solved" and res.status != "inaccurate" else "slack"
+            key = res.status if res.status not in ("solved", "inaccurate") else (
+                "slack" if res.ok and res.slack > s.max_violation else "blocked")
             self.failures[key] = self.failures.get(key, 0) + 1
             self._fallback_steps += 1
             if self._plan_u is not None and self._fallback_steps <= s.max_fallback_steps:
                 mode = "shifted_plan"
-                u = self._guess(t)[0]
+                u = self._shifted_plan(t)[0].copy()
             else:
                 mode = "safe_stop"
                 u = np.zeros(self.team.n_u)
                 self._plan_u = None
             self.fallbacks[mode] += 1
+        ref = (chosen or self.active or self.candidates[0]).ref
+        assert ref is not None
         # blocked path: (almost) no progress planned or made while motion is commanded
         speed = float(np.hypot(u[0], u[1]))
         commanded = float(np.hypot(*ref.v_ref[0]))
         blocked = speed < s.stall_speed
-        if ok and commanded > 0:
-            want = ref.v_ref.sum(axis=0)
-            planned = float(res.u[:, :2].sum(axis=0) @ want) / float(want @ want)  # type: ignore[index]
-            blocked = blocked or planned < s.blocked_progress
+        if chosen is not None and commanded > 0:
+            blocked = blocked or planned_progress(pr, chosen.plan_u, ref.v_ref) < s.blocked_progress  # type: ignore[arg-type]
         if commanded > s.stall_speed and blocked:
             if self._stall_since is None:
                 self._stall_since = t
@@ -260,38 +440,54 @@ class MpcController(Controller):
                 self.safe_stop_reason = (
                     f"path blocked: less than {100 * s.blocked_progress:.0f}% of the commanded "
                     f"progress possible for {s.stall_time:g} s up to t = {t:.2f} s (status "
-                    f"{res.status}, predicted min clearance {res.min_predicted_clearance:.3f} m)"
+                    f"{res.status}, predicted min clearance {res.min_predicted_clearance:.3f} m"
+                    f"{', no route within reach' if len(self.candidates) == 1 else ''})"
                 )
         else:
             self._stall_since = None
         if target is not None and self._target_idx == len(self.targets) - 1:
-            if np.hypot(*(target - z[:2])) < s.goal_tolerance and speed < s.stall_speed:
+            z_goal = target - z[:2]
+            if np.hypot(*z_goal) < s.goal_tolerance and speed < s.stall_speed:
                 self.done = True
         self._u_prev = u.copy()
         self._last_mode = mode
         self.applied.append(u.copy())
         info = res.as_dict()
-        # the whole MPC step (references, rollout, clearances, linearisation, solve, fallback
-        # logic): what a control loop waits for
-        info.update({"mode": mode, "solve_ms": 1e3 * (time.perf_counter() - t_call)})
+        # the whole MPC step (references, rollouts, clearances, linearisation, every candidate's
+        # solve, the choice, fallback logic): what a control loop waits for; the guidance
+        # layer's re-plans are timed apart (guidance_time_ms)
+        info.update({"mode": mode, "solve_ms": 1e3 * (time.perf_counter() - t_call),
+                     "route": self.active.label if self.active is not None else "",
+                     "candidates_solved": len(evaluated)})
         if mode == "safe_stop" and self.safe_stop_reason:
             info["safe_stop_reason"] = self.safe_stop_reason
         self._info = info
         self.results.append(info)
         return u
 
+    def _set_prediction(self, c: Candidate, t: float) -> None:
+        pr = self.problem
+        assert pr is not None and c.result is not None
+        self.prediction = MpcPrediction(
+            t=t + pr.stage_times, z=c.result.z, u=c.result.u,  # type: ignore[arg-type]
+            route=c.label, active_pairs=list(c.result.active_pairs),
+            min_clearance=c.result.min_predicted_clearance,
+        )
+
     def info(self) -> dict[str, Any]:
-        """Diagnostics of the last step (status, solve times, slack, fallback mode)."""
+        """Diagnostics of the last step (status, solve times, slack, fallback mode, route)."""
         return dict(self._info)
 
     def summary(self) -> dict[str, Any]:
-        """Run-level metrics: solve-time statistics, failure counts, modes used for avoidance."""
+        """Run-level metrics: solve-time statistics, failure counts, modes used for avoidance,
+        the routes used (``mpc_route``) and the guidance layer's time."""
         times = np.array([r["solve_ms"] for r in self.results]) if self.results else np.zeros(1)
         parts = {
             k: float(np.median([r[f"t_{k}_ms"] for r in self.results])) if self.results else 0.0
             for k in ("clearance", "linearise", "solve")
         }
         share = mode_shares(np.asarray(self.applied), self.velocity, self.team.n_robots)
+        g = np.array(self.guidance_ms) if self.guidance_ms else np.zeros(0)
         return {
             "solver": self.solver,
             "solve_time_ms": {
@@ -301,6 +497,8 @@ class MpcController(Controller):
             },
             "solve_time_split_median_ms": parts,
             "mpc_steps": len(self.results),
+            "candidates_per_step": float(np.mean([r.get("candidates_solved", 1)
+                                                  for r in self.results])) if self.results else 0.0,
             "failures": dict(sorted(self.failures.items())),
             "failure_count": int(sum(self.failures.values())),
             "fallbacks": dict(self.fallbacks),
@@ -308,10 +506,44 @@ class MpcController(Controller):
             "safe_stop": bool(self.fallbacks["safe_stop"]),
             "safe_stop_reason": self.safe_stop_reason,
             "avoidance_mode_share": share,
+            "mpc_route": self.route_log.to_dict(),
+            "guidance_time_ms": {
+                "plans": int(g.size),
+                "median": float(np.median(g)) if g.size else 0.0,
+                "max": float(np.max(g)) if g.size else 0.0,
+                "total": float(np.sum(g)) if g.size else 0.0,
+            },
             "max_slack": float(max((r["slack"] or 0.0) for r in self.results))
             if self.results
             else 0.0,
         }
+
+
+@dataclass
+class MpcPrediction:
+    """The MPC's last applied plan: stage times ``t`` (H+1,) [s], predicted reduced states ``z``
+    (H+1, 2+3N), inputs ``u`` (H, 2+2N), the candidate ``route`` it belongs to, the clearance
+    pairs with active rows (``active_pairs``) and the smallest predicted clearance [m]."""
+
+    t: FloatArray
+    z: FloatArray
+    u: FloatArray
+    route: str
+    active_pairs: list[str]
+    min_clearance: float
+
+
+_SINGULAR_X = 1e-3  # [m] |X_i| below which the object modes are singular at the start
+
+
+def _clone(backend: Backend) -> Backend:
+    """A backend for another candidate: the same problem and compiled solver, its own warm
+    start and clearance-row cache."""
+    b = copy.copy(backend)
+    b.clearance = copy.copy(backend.clearance)
+    b.clearance.reset()
+    b.reset()
+    return b
 
 
 def mode_shares(u: FloatArray, velocity: FloatArray, n: int) -> dict[str, float]:
@@ -349,5 +581,6 @@ def build_mpc_controller(scenario: Any, solver: str | None = None) -> MpcControl
         scenario.command_velocity(),
         goal=getattr(cmd, "goal", None),
         waypoints=getattr(cmd, "waypoints", None),
+        duration=scenario.duration,
         solver=solver if solver is not None else (st.kind if isinstance(st, MpcSettings) else None),
     )

@@ -15,7 +15,7 @@ import osqp
 
 from ..errors import SolverError
 from ..team import FloatArray
-from .backend import Backend, Subsolution
+from .backend import Backend, Subsolution, stage_index
 from .clearance import ClearanceModel
 from .problem import ClearanceRows, MpcProblem, Reference
 
@@ -61,9 +61,10 @@ class OsqpBackend(Backend):
         self._solver = None
         self._x = self._y = None
 
-    def shift_duals(self, m: int) -> None:
-        """Shift the stored dual variables by ``m`` stages (after the plan was shifted)."""
-        if self._y is None or m <= 0:
+    def shift_duals(self, m: int | np.ndarray) -> None:
+        """Shift the stored dual variables by ``m`` stages, or by the stage map ``m`` (H,)
+        (after the plan was shifted; see :func:`~npd_mpc.mpc.backend.stage_index`)."""
+        if self._y is None or (np.ndim(m) == 0 and int(m) <= 0):
             return
         pr = self.problem
         lay = pr.layout
@@ -82,9 +83,7 @@ class OsqpBackend(Backend):
         ]
         for start, stages, per in segs:
             seg = y[start : start + stages * per].reshape(stages, per)
-            mm = min(m, stages)
-            seg[: stages - mm] = seg[mm:].copy()
-            seg[stages - mm :] = seg[stages - 1]
+            seg[:] = seg[stage_index(m, stages, h)]
 
     def _subproblem(
         self,

@@ -1,16 +1,27 @@
 """The MPC problem over the reduced locked-mode model, shared by both backends.
 
 Multiple shooting: the decision vector is ``w = [z_0..z_H, u_0..u_{H-1}, s]`` with the reduced
-states z_k (2+3N), the mode inputs u_k (2+2N) and K clearance slacks per stage. The cost is
-quadratic in w (so one constant Hessian ``P``; references enter the linear term ``q``):
+states z_k (2+3N), the mode inputs u_k (2+2N) and K clearance slacks per stage. Stage k lasts
+``steps[k]`` seconds (``step`` for the first ``fine_stages`` stages, ``coarse_step`` after: fine
+near, coarse far). The cost is quadratic in w; its Hessian has a fixed sparsity pattern whose
+values depend on the reference (the route's direction enters the contouring blocks):
 
-    sum_k  w_track |(u_x, u_y)_k - v_ref_k|^2 + w_internal |(u^r, u^t)_k|^2
-         + w_rate |u_k - u_{k-1}|^2 + w_heading sum_i (phi_ik - phi_ref_i)^2
-         + w_goal |p_c,k - goal_k|^2 + w_slack sum s
+    sum_k  omega_k [ w_track |(u_x, u_y)_k - v_ref_k|^2 + w_internal |(u^r, u^t)_k|^2 ]
+         + w_rate |u_k - u_{k-1}|^2
+         + omega_k [ w_heading sum_i (phi_ik - phi_ref_ik)^2 + (p_k - r_k)' W_k (p_k - r_k)
+                     + sum_i m_ik ((alpha_ik - alpha_ref_i)^2 + (beta_ik - beta_ref_i)^2)
+                     + w_goal |p_c,k - goal_k|^2 ]
+         + w_slack sum s
 
-The constraints are the initial state, the RK4 dynamics, X_i >= mu, joint limits, platform speed /
-turn rate / joint-rate bounds (functions of z and u), the clearance rows
-``d + grad^T (z_k - zbar_k) + s >= margin`` and a trust region around the linearisation point.
+with omega_k = steps[k] / step (integral weighting on the non-uniform grid), the route's
+contouring weight W_k = w_contour n_k n_k' + w_lag t_k t_k' (t_k, n_k the route's tangent and
+normal at its reference point r_k), posture weights m_ik (the internal reconfiguration targets of
+the "stay on the line" candidate) and the terminal stage's heading and route terms multiplied by
+``w_terminal`` (the cost-to-go). The constraints are the initial state, the RK4 dynamics,
+s_i X_i >= mu (s_i = +-1: an arm that starts behind its platform stays there, as in the thesis's
+swing), joint limits, platform speed / turn rate / joint-rate bounds (functions of z and u), the
+clearance rows ``d + grad^T (z_k - zbar_k) + s >= margin`` and a trust region around the
+linearisation point.
 
 :class:`MpcProblem` builds the QP of one SQP iteration (linearised around ``(zbar, ubar)``) with a
 fixed sparsity pattern: :meth:`MpcProblem.qp` returns matrices that tests can inspect without any
@@ -94,17 +105,30 @@ class Layout:
 
 @dataclass
 class Reference:
-    """What the cost tracks over the horizon.
+    """What the cost tracks over the horizon (one solve).
 
-    ``v_ref`` (H, 2) commanded object velocity per stage [m/s]; ``phi_ref`` (N,) platform heading
-    targets [rad] (already unwrapped near the current headings); ``goal`` (H+1, 2) object-centre
-    positions [m] or None; ``u_prev`` (n_u,) the input applied before stage 0 (rate penalty).
+    ``v_ref`` (H, 2) object velocity per stage [m/s]; ``phi_ref`` platform heading targets [rad],
+    (N,) for every stage or (H, N) per stage k = 1..H (already unwrapped near the current
+    headings); ``u_prev`` (n_u,) the input applied before stage 0 (rate penalty); ``goal``
+    (H+1, 2) object-centre positions [m] tracked with ``w_goal`` (or None).
+
+    Guided solves add: ``track`` (H+1, 2) route reference points r_k [m] with ``track_weight``
+    (H+1, 2, 2) their contouring weights W_k [1/m^2] (row 0 unused); ``posture`` (H+1, N, 2)
+    (alpha, beta) targets [rad] with ``posture_weight`` (H+1, N) [1/rad^2] (0: free);
+    ``x_sign`` (N,) the side +-1 each arm keeps (X_i >= mu or X_i <= -mu) and ``x_lower`` (N,)
+    the bound on s_i X_i [m] (mu, or less when a robot starts inside the band).
     """
 
     v_ref: FloatArray
     phi_ref: FloatArray
     u_prev: FloatArray
     goal: FloatArray | None = None
+    track: FloatArray | None = None
+    track_weight: FloatArray | None = None
+    posture: FloatArray | None = None
+    posture_weight: FloatArray | None = None
+    x_sign: FloatArray | None = None
+    x_lower: FloatArray | None = None
 
 
 @dataclass
@@ -212,13 +236,15 @@ class _Pattern:
 
 
 class MpcProblem:
-    """The MPC problem of one team and grasp (fixed horizon, step and settings).
+    """The MPC problem of one team and grasp (fixed horizon, step lengths and settings).
 
     Parameters
     ----------
     model: the reduced model (its offsets fix the grasp).
-    settings: horizon, step, weights, limits.
-    horizon, step: override ``settings.horizon`` / ``settings.step`` (e.g. for offline planning).
+    settings: horizon, step lengths, weights, limits.
+    horizon, step: override ``settings.horizon`` / ``settings.step`` (e.g. for offline planning);
+        an override of either gives a uniform grid unless ``steps`` is given.
+    steps: the stage lengths (H,) [s] explicitly (then ``horizon`` and ``step`` follow from it).
     """
 
     def __init__(
@@ -228,24 +254,42 @@ class MpcProblem:
         *,
         horizon: int | None = None,
         step: float | None = None,
+        steps: ArrayLike | None = None,
     ) -> None:
         self.model = model
         self.settings = settings
         self.team = model.team
         self.n = self.team.n_robots
-        self.horizon = int(horizon if horizon is not None else settings.horizon)
-        self.step = float(step if step is not None else settings.step)
-        if self.horizon < 2 or not self.step > 0:
+        if steps is not None:
+            hs = np.asarray(steps, dtype=float).reshape(-1)
+        elif horizon is not None or step is not None:
+            hs = np.full(int(horizon if horizon is not None else settings.horizon),
+                         float(step if step is not None else settings.step))
+        else:
+            hs = settings.stage_steps()
+        if hs.size < 2 or not np.all(hs > 0) or not np.all(np.isfinite(hs)):
             raise ConfigurationError(
-                f"MPC horizon must be >= 2 and step > 0 s, got {self.horizon}, {self.step}"
+                f"MPC horizon must have >= 2 stages of positive length [s], got {hs.tolist()}"
             )
+        #: length of each stage [s] (H,)
+        self.steps = hs
+        self.horizon = int(hs.size)
+        #: the first (finest) stage length [s]; the cost weights are per this step
+        self.step = float(hs[0])
         #: time of each stage point z_0..z_H from the start of the horizon [s] (H+1,)
-        self.stage_times = self.step * np.arange(self.horizon + 1, dtype=float)
+        self.stage_times = np.concatenate([[0.0], np.cumsum(hs)])
+        #: integral weight of stage k, steps[k] / step (H,)
+        self.omega = hs / self.step
         rows = settings.pairs_per_stage * (2 if settings.midpoints else 1)
         self.layout = Layout(model.n_z, model.n_u, self.horizon, rows)
         self._build_functions()
         self._build_pattern()
         self._build_cost()
+
+    @property
+    def uniform(self) -> bool:
+        """True when every stage has the same length."""
+        return bool(np.all(self.steps == self.steps[0]))
 
     # ------------------------------------------------------------------ symbolic pieces
     def rates_expr(self, z: ca.SX, u: ca.SX) -> ca.SX:
@@ -273,6 +317,12 @@ class MpcProblem:
             xs.append(bx)
         return ca.vertcat(*xs)
 
+    def arm_x(self, z: ArrayLike) -> FloatArray:
+        """Body-frame X_i (N,) [m] of reduced state z."""
+        zz = np.asarray(z, dtype=float)
+        al, be = zz[3::3][: self.n], zz[4::3][: self.n]
+        return self.team.l1 * np.cos(al) + self.team.l2 * np.cos(al + be)
+
     def rate_limits(self) -> FloatArray:
         """Bounds on |v_i|, |w_i|, |alpha_dot_i|, |beta_dot_i| stacked like :meth:`rates_expr`."""
         s = self.settings
@@ -282,7 +332,8 @@ class MpcProblem:
         nz, nu, h = self.model.n_z, self.model.n_u, self.horizon
         z = ca.SX.sym("z", nz)
         u = ca.SX.sym("u", nu)
-        f_next = self.model.sym["rk4"](z, u, self.step)
+        dt = ca.SX.sym("dt")
+        f_next = self.model.sym["rk4"](z, u, dt)
         ja = ca.jacobian(f_next, z)
         jb = ca.jacobian(f_next, u)
         g = self.rates_expr(z, u)
@@ -296,7 +347,7 @@ class MpcProblem:
         cols = [ca.SX(m.nz[:]) if m.nnz() else ca.SX(0, 1) for m in (ja, jb, gz, gu, dx)]
         stage_out = ca.vertcat(f_next, cols[0], cols[1], g, cols[2], cols[3])
         state_out = ca.vertcat(x, cols[4])
-        stage = ca.Function("mpc_stage", [z, u], [stage_out])
+        stage = ca.Function("mpc_stage", [z, u, dt], [stage_out])
         state = ca.Function("mpc_state", [z], [state_out])
         self._sizes = [nz, ja.nnz(), jb.nnz(), 4 * self.n, gz.nnz(), gu.nnz()]
         self._state_sizes = [self.n, dx.nnz()]
@@ -306,16 +357,19 @@ class MpcProblem:
         self._state_map = NumericFunction(state.map(h))
         zs = ca.MX.sym("z0", nz)
         us = ca.MX.sym("U", nu, h)
+        hs = ca.MX.sym("h", 1, h)
         roll = self.model.sym["rk4"].mapaccum("roll", h)
         self._roll = NumericFunction(
-            ca.Function("rollout", [zs, us], [roll(zs, us, self.step)]).expand()
+            ca.Function("rollout", [zs, us, hs], [roll(zs, us, hs)]).expand()
         )
+        #: robot of each nonzero of dX/dz (to flip the sign of an arm's X row)
+        self._dx_robot = np.asarray(self.sp_dx.get_triplet()[0], dtype=np.int64)
 
     def rollout(self, z0: ArrayLike, uu: ArrayLike) -> FloatArray:
         """States z_0..z_H (H+1, n_z) of the reduced model under inputs ``uu`` (H, n_u)."""
         z0 = np.asarray(z0, dtype=float)
-        out = np.asarray(self._roll(z0, np.asarray(uu, dtype=float).T))
-        return np.vstack([z0, out.T])
+        out = np.asarray(self._roll(z0, np.asarray(uu, dtype=float).T, self.steps))
+        return np.vstack([z0, out.reshape(-1, self.horizon).T])
 
     # ------------------------------------------------------------------ pattern
     def _build_pattern(self) -> None:
@@ -333,7 +387,7 @@ class MpcProblem:
         pat.add(r_dyn + ks[:, None] * nz + ar[None, :], ks[:, None] * nz + ac[None, :])
         br, bc = (np.asarray(v) for v in self.sp_b.get_triplet())
         pat.add(r_dyn + ks[:, None] * nz + br[None, :], lay.u0 + ks[:, None] * nu + bc[None, :])
-        # X_i >= mu at z_1..z_H
+        # s_i X_i >= lower at z_1..z_H
         r_x = pat.add_rows("arm_x", h * n)
         xr, xc = (np.asarray(v) for v in self.sp_dx.get_triplet())
         pat.add(r_x + ks[:, None] * n + xr[None, :], (ks[:, None] + 1) * nz + xc[None, :])
@@ -355,7 +409,8 @@ class MpcProblem:
         self.n_rows = pat.n_rows
 
     def _a_values(
-        self, stage: list[FloatArray], state: list[FloatArray], clear: ClearanceRows
+        self, stage: list[FloatArray], state: list[FloatArray], clear: ClearanceRows,
+        x_sign: FloatArray,
     ) -> FloatArray:
         lay = self.layout
         _, a_nz, b_nz, _, gz_nz, gu_nz = stage
@@ -368,7 +423,7 @@ class MpcProblem:
                 np.ones(lay.horizon * lay.n_z),
                 -a_nz.T.ravel(),
                 -b_nz.T.ravel(),
-                dx_nz.T.ravel(),
+                (dx_nz * x_sign[self._dx_robot][:, None]).T.ravel(),
                 gz_nz.T.ravel(),
                 gu_nz.T.ravel(),
                 (th * grad).ravel(),
@@ -380,86 +435,167 @@ class MpcProblem:
 
     # ------------------------------------------------------------------ cost
     def _build_cost(self) -> None:
-        s, lay, n = self.settings, self.layout, self.n
-        diag = np.zeros(lay.n_w)
-        rate = s.w_rate
-        off = []  # (i, j, value) of the upper triangle, i < j
-        for k in range(lay.horizon):
-            iu = lay.u(k).start
-            diag[iu : iu + 2] += s.w_track
-            diag[iu + 2 : iu + lay.n_u] += s.w_internal
-            diag[iu : iu + lay.n_u] += rate * (2.0 if k < lay.horizon - 1 else 1.0)
-            if k > 0 and rate > 0:
-                prev = lay.u(k - 1).start
-                off += [(prev + j, iu + j, -rate) for j in range(lay.n_u)]
-        for k in range(1, lay.horizon + 1):
-            wz = s.w_heading * (s.w_terminal if k == lay.horizon else 1.0)
-            iz = lay.z(k).start
-            diag[iz + 2 + 3 * np.arange(n)] += wz
-            diag[iz : iz + 2] += s.w_goal
-        self.cost_diag = diag
-        rows = list(range(lay.n_w)) + [a for a, _, _ in off]
-        cols = list(range(lay.n_w)) + [b for _, b, _ in off]
-        vals = list(2.0 * diag) + [2.0 * v for _, _, v in off]
-        self.P = sp.csc_matrix((vals, (rows, cols)), shape=(lay.n_w, lay.n_w))
-        self.P.sort_indices()
-        self._hessian: sp.csc_matrix | None = None
+        """The Hessian's fixed pattern (upper triangle): the diagonal, the input-rate couplings
+        of consecutive stages and the (x, y) coupling of p_c at every stage point."""
+        s, lay = self.settings, self.layout
+        h, nu, nz = lay.horizon, lay.n_u, lay.n_z
+        diag = np.arange(lay.n_w)
+        rate_i = np.concatenate([lay.u(k - 1).start + np.arange(nu) for k in range(1, h)]) \
+            if h > 1 else np.zeros(0, dtype=np.int64)
+        rate_j = rate_i + nu
+        pxy_i = np.arange(h + 1) * nz
+        rows = np.concatenate([diag, rate_i, pxy_i])
+        cols = np.concatenate([diag, rate_j, pxy_i + 1])
+        slot = np.arange(1, rows.size + 1, dtype=float)
+        pat = sp.csc_matrix((slot, (rows, cols)), shape=(lay.n_w, lay.n_w))
+        pat.sort_indices()
+        self._p_perm = pat.data.astype(np.int64) - 1
+        self._p_counts = (lay.n_w, rate_i.size, pxy_i.size)
+        self.P_pattern = sp.csc_matrix(
+            (np.ones(pat.nnz), pat.indices, pat.indptr), shape=pat.shape)
+        self._rate_off = np.full(rate_i.size, -2.0 * s.w_rate)
         prox = np.zeros(lay.n_w)
         prox[lay.z(1).start : lay.s0] = 2.0 * s.w_prox
         self.prox = prox
-        #: the QP's Hessian: cost + proximal term on z_1..z_H and u (same sparsity as P)
-        self.P_qp = (self.P + sp.diags(prox)).tocsc()
-        self.P_qp.sort_indices()
+        default = Reference(np.zeros((h, 2)), np.zeros(self.n), np.zeros(nu))
+        #: the Hessian's upper triangle for a plain velocity-tracking reference (no route)
+        self.P = self.cost_matrix(default)
+        self.P_qp = self.cost_matrix(default, proximal=True)
+        self._hessian: sp.csc_matrix | None = None
 
-    def hessian(self) -> sp.csc_matrix:
-        """The full symmetric cost Hessian (``P`` holds its upper triangle)."""
+    def _state_weights(self) -> FloatArray:
+        """Integral weight of each stage point z_1..z_H (that of the stage leading to it), with
+        the terminal multiplier on the last one, (H,)."""
+        w = self.omega.copy()
+        w[-1] *= self.settings.w_terminal
+        return w
+
+    def _diag_and_xy(self, ref: Reference) -> tuple[FloatArray, FloatArray]:
+        """Half the Hessian's diagonal (n_w,) and the (x, y) couplings (H+1,) for ``ref``."""
+        s, lay, n = self.settings, self.layout, self.n
+        h, nu = lay.horizon, lay.n_u
+        diag = np.zeros(lay.n_w)
+        uu = diag[lay.u0 : lay.s0].reshape(h, nu)
+        uu[:, :2] += s.w_track * self.omega[:, None]
+        uu[:, 2:] += s.w_internal * self.omega[:, None]
+        uu += s.w_rate
+        uu[:-1] += s.w_rate
+        zz = diag[: lay.u0].reshape(h + 1, lay.n_z)
+        ws = self._state_weights()
+        zz[1:, 2 + 3 * np.arange(n)] += s.w_heading * ws[:, None]
+        zz[1:, :2] += s.w_goal * self.omega[:, None] if ref.goal is not None else 0.0
+        xy = np.zeros(h + 1)
+        if ref.track is not None and ref.track_weight is not None:
+            tw = np.asarray(ref.track_weight, dtype=float)
+            wt = np.concatenate([[0.0], ws])
+            zz[:, 0] += wt * tw[:, 0, 0]
+            zz[:, 1] += wt * tw[:, 1, 1]
+            xy = wt * tw[:, 0, 1]
+        if ref.posture_weight is not None:
+            pw = np.asarray(ref.posture_weight, dtype=float)
+            wt = np.concatenate([[0.0], self.omega])[:, None] * pw
+            zz[:, 3 + 3 * np.arange(n)] += wt
+            zz[:, 4 + 3 * np.arange(n)] += wt
+        return diag, xy
+
+    def cost_matrix(self, ref: Reference, proximal: bool = False) -> sp.csc_matrix:
+        """Upper triangle of the cost Hessian for ``ref`` (pattern :attr:`P_pattern`); with
+        ``proximal`` the QP's, which adds the proximal term ``w_prox`` on z_1..z_H and u."""
+        diag, xy = self._diag_and_xy(ref)
+        d = 2.0 * diag + (self.prox if proximal else 0.0)
+        vals = np.concatenate([d, self._rate_off, 2.0 * xy])[self._p_perm]
+        pat = self.P_pattern
+        return sp.csc_matrix((vals, pat.indices, pat.indptr), shape=pat.shape)
+
+    def hessian(self, ref: Reference | None = None) -> sp.csc_matrix:
+        """The full symmetric cost Hessian (of ``ref``; default: plain velocity tracking)."""
+        if ref is not None:
+            p = self.cost_matrix(ref)
+            return (p + p.T - sp.diags(p.diagonal())).tocsc()
         if self._hessian is None:
             self._hessian = (self.P + self.P.T - sp.diags(self.P.diagonal())).tocsc()
         return self._hessian
 
+    def _posture_targets(self, ref: Reference) -> FloatArray | None:
+        if ref.posture is None or ref.posture_weight is None:
+            return None
+        return np.nan_to_num(np.asarray(ref.posture, dtype=float))
+
     def q_vector(self, ref: Reference) -> FloatArray:
         """Linear cost term of the QP for references ``ref``."""
         s, lay, n = self.settings, self.layout, self.n
+        h = lay.horizon
         q = np.zeros(lay.n_w)
-        uu = q[lay.u0 : lay.s0].reshape(lay.horizon, lay.n_u)
-        uu[:, :2] -= 2.0 * s.w_track * np.asarray(ref.v_ref)
+        uu = q[lay.u0 : lay.s0].reshape(h, lay.n_u)
+        uu[:, :2] -= 2.0 * s.w_track * self.omega[:, None] * np.asarray(ref.v_ref)
         uu[0, :] -= 2.0 * s.w_rate * np.asarray(ref.u_prev)
-        zz = q[: lay.u0].reshape(lay.horizon + 1, lay.n_z)
-        wz = np.full(lay.horizon, s.w_heading)
-        wz[-1] *= s.w_terminal
-        zz[1:, 2 + 3 * np.arange(n)] -= 2.0 * wz[:, None] * np.asarray(ref.phi_ref)[None, :]
+        zz = q[: lay.u0].reshape(h + 1, lay.n_z)
+        ws = self._state_weights()
+        phi = np.broadcast_to(np.asarray(ref.phi_ref, dtype=float), (h, n))
+        zz[1:, 2 + 3 * np.arange(n)] -= 2.0 * s.w_heading * ws[:, None] * phi
         if ref.goal is not None and s.w_goal > 0:
-            zz[1:, :2] -= 2.0 * s.w_goal * np.asarray(ref.goal)[1:]
+            zz[1:, :2] -= 2.0 * s.w_goal * self.omega[:, None] * np.asarray(ref.goal)[1:]
+        if ref.track is not None and ref.track_weight is not None:
+            wt = np.concatenate([[0.0], ws])[:, None, None] * np.asarray(ref.track_weight)
+            zz[:, :2] -= 2.0 * np.einsum("kij,kj->ki", wt, np.asarray(ref.track, dtype=float))
+        post = self._posture_targets(ref)
+        if post is not None:
+            wt = np.concatenate([[0.0], self.omega])[:, None] * np.asarray(ref.posture_weight)
+            zz[:, 3 + 3 * np.arange(n)] -= 2.0 * wt * post[:, :, 0]
+            zz[:, 4 + 3 * np.arange(n)] -= 2.0 * wt * post[:, :, 1]
         q[lay.s0 :] = s.w_slack
         return q
 
     def cost_constant(self, ref: Reference) -> float:
         """Constant part of the cost (so that :meth:`cost` is the full stage sum)."""
-        s = self.settings
-        c = s.w_track * float(np.sum(np.asarray(ref.v_ref) ** 2))
+        s, n, h = self.settings, self.n, self.horizon
+        c = s.w_track * float(np.sum(self.omega[:, None] * np.asarray(ref.v_ref) ** 2))
         c += s.w_rate * float(np.sum(np.asarray(ref.u_prev) ** 2))
-        wz = np.full(self.horizon, s.w_heading)
-        wz[-1] *= s.w_terminal
-        c += float(np.sum(wz) * np.sum(np.asarray(ref.phi_ref) ** 2))
+        ws = self._state_weights()
+        phi = np.broadcast_to(np.asarray(ref.phi_ref, dtype=float), (h, n))
+        c += s.w_heading * float(np.sum(ws[:, None] * phi**2))
         if ref.goal is not None and s.w_goal > 0:
-            c += s.w_goal * float(np.sum(np.asarray(ref.goal)[1:] ** 2))
+            c += s.w_goal * float(np.sum(self.omega[:, None] * np.asarray(ref.goal)[1:] ** 2))
+        if ref.track is not None and ref.track_weight is not None:
+            wt = np.concatenate([[0.0], ws])[:, None, None] * np.asarray(ref.track_weight)
+            r = np.asarray(ref.track, dtype=float)
+            c += float(np.einsum("ki,kij,kj->", r, wt, r))
+        post = self._posture_targets(ref)
+        if post is not None:
+            wt = np.concatenate([[0.0], self.omega])[:, None] * np.asarray(ref.posture_weight)
+            c += float(np.sum(wt[:, :, None] * post**2))
         return c
 
     def cost(self, w: FloatArray, ref: Reference) -> float:
         """Full cost of decision vector ``w``."""
-        return float(0.5 * w @ (self.hessian() @ w) + self.q_vector(ref) @ w + self.cost_constant(ref))
+        hess = self.hessian(ref if _has_guidance(ref) else None)
+        return float(0.5 * w @ (hess @ w) + self.q_vector(ref) @ w + self.cost_constant(ref))
 
     # ------------------------------------------------------------------ the QP
     def evaluate(self, zz: FloatArray, uu: FloatArray) -> tuple[list, list]:
         """Stage values and Jacobians at (Z, U): (F, A_nz, B_nz, g, Gz_nz, Gu_nz), (X, dX_nz),
         each (len, H)."""
-        out = np.asarray(self._stage_map(zz[:-1].T, uu.T)).reshape(-1, self.horizon, order="F")
+        out = np.asarray(self._stage_map(zz[:-1].T, uu.T, self.steps)).reshape(
+            -1, self.horizon, order="F")
         st = np.asarray(self._state_map(zz[1:].T)).reshape(-1, self.horizon, order="F")
         cut = np.cumsum([0] + self._sizes)
         stage = [out[cut[j] : cut[j + 1]] for j in range(len(self._sizes))]
         cut2 = np.cumsum([0] + self._state_sizes)
         state = [st[cut2[j] : cut2[j + 1]] for j in range(len(self._state_sizes))]
         return stage, state
+
+    def x_bounds(self, z0: ArrayLike, ref: Reference | None = None) -> tuple[FloatArray, FloatArray]:
+        """(sign s_i, lower bound on s_i X_i) per robot: from ``ref`` when it carries them, else
+        the side each arm is on at ``z0`` and mu — or, for an arm that starts closer than mu to
+        X = 0, its starting |X_i| (less 1 mm): it may not get closer, and need not reach mu at
+        once (a start inside the band stays solvable)."""
+        if ref is not None and ref.x_sign is not None and ref.x_lower is not None:
+            return np.asarray(ref.x_sign, dtype=float), np.asarray(ref.x_lower, dtype=float)
+        x0 = self.arm_x(z0)
+        sign = np.where(x0 < 0.0, -1.0, 1.0)
+        mu = self.settings.mu
+        lower = np.minimum(mu, np.abs(x0) - 1e-3)
+        return sign, lower
 
     def qp(
         self,
@@ -506,10 +642,11 @@ class MpcProblem:
         c = f_next.T - a_mats - b_mats
         dyn = self.row_blocks["dynamics"]
         lo[dyn] = hi[dyn] = c.ravel()
-        # X_i >= mu (linearised at zbar_{1..H})
+        # s_i X_i >= lower_i (linearised at zbar_{1..H})
+        sign, lower = self.x_bounds(z0, ref)
         dxz = _batched_matvec(self.sp_dx, dx_nz, zbar[1:])
         rx = self.row_blocks["arm_x"]
-        lo[rx] = (s.mu - xval.T + dxz).ravel()
+        lo[rx] = (lower[None, :] - sign[None, :] * (xval.T - dxz)).ravel()
         # rate bounds
         gzz = _batched_matvec(self.sp_gz, gz_nz, zbar[:-1])
         guu = _batched_matvec(self.sp_gu, gu_nz, ubar)
@@ -522,12 +659,13 @@ class MpcProblem:
         rc = self.row_blocks["clearance"]
         lo_c = s.margin + backoff - clear.constant(zbar)
         lo[rc] = np.where(clear.active, lo_c, -INF).ravel()
-        ax = self._a_values(stage, state, clear)
+        ax = self._a_values(stage, state, clear, sign)
         a_mat = sp.csc_matrix(
             (ax, self.A_pattern.indices, self.A_pattern.indptr), shape=self.A_pattern.shape
         )
+        p_mat = self.cost_matrix(ref, proximal=True) if _has_guidance(ref) else self.P_qp
         qv = self.q_vector(ref) - self.prox * self.layout.join(zbar, ubar)
-        return QpData(self.P_qp, qv, a_mat, lo, hi, self.row_blocks)
+        return QpData(p_mat, qv, a_mat, lo, hi, self.row_blocks)
 
     # ------------------------------------------------------------------ references
     def reference(
@@ -540,7 +678,8 @@ class MpcProblem:
     ) -> Reference:
         """References for state ``z0``: track ``velocity`` (2,) [m/s]; when ``goal`` (2,) [m] is
         given, head for it at most at |velocity| and slow down on arrival. The platforms' heading
-        target is ``heading`` [rad] if given, else the direction of travel."""
+        target is ``heading`` [rad] if given, else the direction of travel (turned by pi for an
+        arm behind its platform, X_i < 0, which travels backwards as in the thesis's swing)."""
         z0 = np.asarray(z0, dtype=float)
         v = np.asarray(velocity, dtype=float).reshape(2)
         speed = float(np.hypot(*v))
@@ -559,18 +698,27 @@ class MpcProblem:
                 goal_path[k] = pos
                 dd = g - pos
                 r = float(np.hypot(*dd))
-                sp_k = min(speed, r / self.step) if r > 1e-9 else 0.0
+                sp_k = min(speed, r / self.steps[k]) if r > 1e-9 else 0.0
                 v_ref[k] = dd / r * sp_k if r > 1e-9 else 0.0
-                pos = pos + v_ref[k] * self.step
+                pos = pos + v_ref[k] * self.steps[k]
             goal_path[h] = pos
             if dist > 1e-9:
                 v = d / dist * speed
         if heading is None:
             heading = math.atan2(v[1], v[0]) if speed > 1e-9 else None
         phis = z0[2::3][: self.n]
-        phi_ref = phis.copy() if heading is None else wrap_to(np.full(self.n, heading), phis)
+        if heading is None:
+            phi_ref = phis.copy()
+        else:
+            back = np.where(self.arm_x(z0) < 0.0, np.pi, 0.0)
+            phi_ref = wrap_to(heading + back, phis)
         up = np.zeros(self.model.n_u) if u_prev is None else np.asarray(u_prev, dtype=float)
         return Reference(v_ref=v_ref, phi_ref=phi_ref, u_prev=up, goal=goal_path)
+
+
+def _has_guidance(ref: Reference) -> bool:
+    """True when ``ref`` changes the Hessian (route, posture or goal terms)."""
+    return ref.track_weight is not None or ref.posture_weight is not None or ref.goal is not None
 
 
 _SCATTER: dict[tuple, tuple[np.ndarray, FloatArray]] = {}

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 __all__ = ["MpcSettings"]
@@ -27,7 +28,21 @@ class MpcSettings(BaseModel):
         "'ipopt' (nonlinear programme through CasADi nlpsol). Overridden by kind mpc-osqp/-ipopt.",
     )
     horizon: int = Field(default=20, ge=2, le=400, description="Number of prediction stages H.")
-    step: float = Field(default=0.1, gt=0.0, le=2.0, description="Prediction step [s].")
+    step: float = Field(
+        default=0.1, gt=0.0, le=2.0, description="Prediction step of the first (fine) stages [s]."
+    )
+    fine_stages: int | None = Field(
+        default=None,
+        ge=1,
+        description="Stages of length `step`; the rest of the horizon uses `coarse_step` (fine "
+        "near, coarse far: a longer preview for the same number of stages). None: all stages.",
+    )
+    coarse_step: float | None = Field(
+        default=None,
+        gt=0.0,
+        le=2.0,
+        description="Length of the stages after the first `fine_stages` [s] (None: `step`).",
+    )
     solve_period: float | None = Field(
         default=None,
         gt=0.0,
@@ -71,6 +86,68 @@ class MpcSettings(BaseModel):
         ge=0.0,
         description="Proximal weight on |w - w_bar|^2 in each SQP subproblem (QP backend only): "
         "damps the step and conditions the QP for OSQP; it vanishes at convergence.",
+    )
+
+    # --- guidance (routes, candidates) -------------------------------------------------------
+    guided: bool = Field(
+        default=True,
+        description="Use the guidance layer: route candidates in distinct homotopy classes and "
+        "the 'stay on the line' reconfiguration when the analytic test says it suffices, one "
+        "local MPC per candidate (False: the plain MPC tracking the commanded velocity).",
+    )
+    w_contour: float = Field(
+        default=20.0, ge=0.0, description="Weight on a route's cross-track error [1/m^2]."
+    )
+    w_lag: float = Field(
+        default=2.0, ge=0.0, description="Weight on a route's along-track (lag) error [1/m^2]."
+    )
+    w_line_contour: float = Field(
+        default=1000.0,
+        ge=0.0,
+        description="Cross-track weight of the 'stay on the line' candidate [1/m^2] (heavy: the "
+        "object keeps its commanded line while the platforms reconfigure).",
+    )
+    w_posture: float = Field(
+        default=20.0,
+        ge=0.0,
+        description="Weight pulling each robot the reconfiguration plan moves to its target "
+        "shoulder angle alpha_i^d (and its elbow beta_i held) [1/rad^2].",
+    )
+    w_posture_hold: float = Field(
+        default=1.0,
+        ge=0.0,
+        description="Weight holding the posture of the robots the reconfiguration plan does not "
+        "move [1/rad^2].",
+    )
+    route_speed_max: float = Field(
+        default=1.5,
+        ge=1.0,
+        description="The route speed is the commanded speed stretched by route length / chord "
+        "(to keep the commanded progress), at most this multiple of the commanded speed.",
+    )
+    switch_margin: float = Field(
+        default=1.0,
+        ge=0.0,
+        description="An alternative route replaces the active one only when its estimated "
+        "arrival is earlier by this much [s] (hysteresis: no chattering)...",
+    )
+    switch_confirm: int = Field(
+        default=3,
+        ge=1,
+        description="... on this many consecutive evaluations (or at once when the active "
+        "candidate is not usable).",
+    )
+    candidates_per_step: int = Field(
+        default=2,
+        ge=1,
+        le=10,
+        description="Candidates solved per MPC step: the active one and the others in turn "
+        "(all of them when none is usable).",
+    )
+    replan_period: float = Field(
+        default=1.0,
+        gt=0.0,
+        description="Time between the guidance layer's re-plans in closed loop [s].",
     )
 
     # --- limits ------------------------------------------------------------------------------
@@ -227,6 +304,18 @@ class MpcSettings(BaseModel):
         elif self.kind == "mpc-ipopt":
             object.__setattr__(self, "solver", "ipopt")
         return self
+
+    def stage_steps(self) -> np.ndarray:
+        """The length of every prediction stage [s], shape (horizon,)."""
+        steps = np.full(self.horizon, self.step)
+        if self.fine_stages is not None and self.coarse_step is not None:
+            steps[min(self.fine_stages, self.horizon) :] = self.coarse_step
+        return steps
+
+    @property
+    def preview(self) -> float:
+        """Length of the horizon [s]."""
+        return float(self.stage_steps().sum())
 
     @property
     def backend(self) -> str:
