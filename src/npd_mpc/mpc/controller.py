@@ -231,6 +231,8 @@ class MpcController(Controller):
         kept: list[Candidate] = []
         for route in plan.routes:
             c = old.pop(route.label, None)
+            if c is None and route.kind != "line":
+                c = self._same_route(route, old)
             if c is None:
                 c = self._new_candidate(route.label, route.kind, route)
             elif c is self.active and c.kind == "line":
@@ -241,14 +243,32 @@ class MpcController(Controller):
             c.posture = (posture_targets(route, self._q0, self.settings, self._t0)
                          if route.kind == "line" and self._q0 is not None else None)
             kept.append(c)
-        if self.active is not None and self.active.label in old:
-            kept.append(old.pop(self.active.label))  # withdrawn, but kept while usable
+        act = self.active
+        if act is not None and act.kind == "line" and act.label in old:
+            kept.append(old.pop(act.label))  # withdrawn, but kept while its MPC finds it usable
         kept.append(old.pop("free", None) or self._new_candidate("free", "free"))
         fresh = [c for c in kept if c.evaluations == 0]
         self.candidates = kept
         assert self.model is not None
         self._warm_up(fresh, self.model.z_from_q(q), t)
         self.guidance_ms.append(1e3 * (time.perf_counter() - t_start))
+
+    def _same_route(self, route: Any, old: dict[str, Candidate]) -> Candidate | None:
+        """The unmatched detour candidate whose route ``route`` continues (a re-plan may name
+        the same homotopy class differently once other obstacles come into view): the nearest
+        one within ``ROUTE_MATCH`` metres over the next stretch, which keeps its name, plan
+        and warm start."""
+        best, best_d = None, ROUTE_MATCH
+        pts = _stretch(route)
+        for c in old.values():
+            if c.route is None or c.kind == "line" or not hasattr(c.route, "distance"):
+                continue
+            d = float(np.max(c.route.distance(pts)))
+            if d < best_d:
+                best, best_d = c, d
+        if best is not None:
+            old.pop(best.label)
+        return best
 
     def _warm_up(self, fresh: list[Candidate], z: FloatArray, t: float) -> None:
         """Solve each new candidate once, so that its solver set-up (allocation, first
@@ -534,6 +554,16 @@ class MpcPrediction:
 
 
 _SINGULAR_X = 1e-3  # [m] |X_i| below which the object modes are singular at the start
+#: Largest distance [m] between two routes of consecutive plans that count as the same route.
+ROUTE_MATCH = 1.0
+#: Length [m] of the stretch of a route compared by the match.
+ROUTE_MATCH_STRETCH = 8.0
+
+
+def _stretch(route: Any) -> FloatArray:
+    """Points along the first ``ROUTE_MATCH_STRETCH`` metres of ``route``."""
+    s = np.linspace(0.0, min(float(route.length), ROUTE_MATCH_STRETCH), 17)
+    return np.asarray(route.point(s), dtype=float)
 
 
 def _clone(backend: Backend) -> Backend:

@@ -107,7 +107,7 @@ class OsqpBackend(Backend):
                 self._solver = osqp.OSQP()
                 self._solver.setup(qp.P, qp.q, qp.A, qp.l, qp.u, **self.options)
             else:
-                self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data)
+                self._solver.update(q=qp.q, l=qp.l, u=qp.u, Px=qp.P.data, Ax=qp.A.data)
             if self._y is not None:
                 self._solver.warm_start(x=x0, y=self._y)
             else:

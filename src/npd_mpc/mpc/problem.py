@@ -504,8 +504,7 @@ class MpcProblem:
         diag, xy = self._diag_and_xy(ref)
         d = 2.0 * diag + (self.prox if proximal else 0.0)
         vals = np.concatenate([d, self._rate_off, 2.0 * xy])[self._p_perm]
-        pat = self.P_pattern
-        return sp.csc_matrix((vals, pat.indices, pat.indptr), shape=pat.shape)
+        return _with_data(self.P_pattern, vals)
 
     def hessian(self, ref: Reference | None = None) -> sp.csc_matrix:
         """The full symmetric cost Hessian (of ``ref``; default: plain velocity tracking)."""
@@ -568,8 +567,10 @@ class MpcProblem:
 
     def cost(self, w: FloatArray, ref: Reference) -> float:
         """Full cost of decision vector ``w``."""
-        hess = self.hessian(ref if _has_guidance(ref) else None)
-        return float(0.5 * w @ (hess @ w) + self.q_vector(ref) @ w + self.cost_constant(ref))
+        p = self.cost_matrix(ref) if _has_guidance(ref) else self.P
+        # 1/2 w'Hw with H = P + P' - diag(P) from the upper triangle P alone
+        quad = float(w @ (p @ w)) - 0.5 * float(np.sum(p.diagonal() * w * w))
+        return quad + float(self.q_vector(ref) @ w) + self.cost_constant(ref)
 
     # ------------------------------------------------------------------ the QP
     def evaluate(self, zz: FloatArray, uu: FloatArray) -> tuple[list, list]:
@@ -659,10 +660,7 @@ class MpcProblem:
         rc = self.row_blocks["clearance"]
         lo_c = s.margin + backoff - clear.constant(zbar)
         lo[rc] = np.where(clear.active, lo_c, -INF).ravel()
-        ax = self._a_values(stage, state, clear, sign)
-        a_mat = sp.csc_matrix(
-            (ax, self.A_pattern.indices, self.A_pattern.indptr), shape=self.A_pattern.shape
-        )
+        a_mat = _with_data(self.A_pattern, self._a_values(stage, state, clear, sign))
         p_mat = self.cost_matrix(ref, proximal=True) if _has_guidance(ref) else self.P_qp
         qv = self.q_vector(ref) - self.prox * self.layout.join(zbar, ubar)
         return QpData(p_mat, qv, a_mat, lo, hi, self.row_blocks)
@@ -714,6 +712,11 @@ class MpcProblem:
             phi_ref = wrap_to(heading + back, phis)
         up = np.zeros(self.model.n_u) if u_prev is None else np.asarray(u_prev, dtype=float)
         return Reference(v_ref=v_ref, phi_ref=phi_ref, u_prev=up, goal=goal_path)
+
+
+def _with_data(pattern: sp.csc_matrix, data: FloatArray) -> sp.csc_matrix:
+    """A CSC matrix with ``pattern``'s structure and the values ``data``."""
+    return sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=pattern.shape)
 
 
 def _has_guidance(ref: Reference) -> bool:
