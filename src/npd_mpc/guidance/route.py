@@ -1,0 +1,176 @@
+"""A route for the object centre: a polyline with arc-length queries, vectorised in numpy."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from ..errors import ConfigurationError
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..feasibility import FeasibilityReport
+
+FloatArray = NDArray[np.float64]
+
+RouteKind = Literal["line", "direct", "detour"]
+
+__all__ = ["Route", "RouteKind"]
+
+
+@dataclass(eq=False)
+class Route:
+    """A route candidate for p_c.
+
+    Attributes
+    ----------
+    label:
+        What it is, e.g. ``"line"``, ``"direct"``, ``"left of obstacle 3"``,
+        ``"left of obstacle 3, right of obstacles 4+5"`` (obstacle indices of the world, 0-based).
+    kind:
+        ``"line"`` (the commanded straight line, internal reconfiguration where needed),
+        ``"direct"`` (the straight segment to the target, C-free) or ``"detour"``.
+    points:
+        (M, 2) vertices [m], M >= 2, no repeated consecutive points.
+    signature:
+        Homotopy signature within one plan: per C-obstacle component of
+        :attr:`GuidancePlan.c_obstacles` (in that order) the route's winding class about a point
+        inside it; equal for routes of one plan that can be deformed into each other in free
+        space. ``()`` for the line candidate (it may pass through C-obstacles).
+    open_end:
+        True for a velocity command: :meth:`point`, :meth:`tangent`, :meth:`heading` and
+        :meth:`project` continue straight along the last segment for s > length (the route is
+        usable beyond its end). False (a goal): they clamp at the end.
+    reconfiguration:
+        The :class:`~npd_mpc.feasibility.FeasibilityReport` of the line candidate (its ``plan``:
+        ``moving``, ``Y_d``, ``alpha_d``; ``T_bar``, ``Tc``), else None.
+    min_gap:
+        Smallest distance of the polyline to the C-obstacles [m] (0 where it touches or
+        crosses them; negative, minus the depth, when it starts inside one).
+    headings:
+        (low, high) travel headings [rad] the C-obstacles the route was certified against were
+        built for (the platforms' headings along the route lie within).
+    cost:
+        What the routes are sorted by [m]: the length still to drive (for the line: along the
+        line from the current projection, plus the cross-track distance).
+    """
+
+    label: str
+    kind: RouteKind
+    points: FloatArray
+    signature: tuple[int, ...] = ()
+    open_end: bool = True
+    reconfiguration: FeasibilityReport | None = field(default=None, repr=False)
+    min_gap: float = math.inf
+    cost: float = math.nan
+    headings: tuple[float, float] = (-math.pi, math.pi)
+    direction: FloatArray | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.points, dtype=float).reshape(-1, 2)
+        if p.shape[0] < 1 or not np.all(np.isfinite(p)):
+            raise ConfigurationError(f"route {self.label!r}: points must be finite (M, 2) [m]")
+        keep = np.ones(len(p), dtype=bool)
+        keep[1:] = np.any(np.abs(np.diff(p, axis=0)) > 1e-12, axis=1)
+        p = p[keep]
+        if p.shape[0] == 1:  # a point: extend along the given direction by a zero-length stub
+            d = np.array([1.0, 0.0]) if self.direction is None else np.asarray(self.direction, float)
+            d = d / max(float(np.hypot(*d)), 1e-300)
+            p = np.vstack([p, p[0] + 1e-9 * d])
+        self.points = p
+        seg = np.diff(p, axis=0)
+        self._seg_len = np.hypot(seg[:, 0], seg[:, 1])
+        self._tan = seg / self._seg_len[:, None]
+        self._s0 = np.concatenate([[0.0], np.cumsum(self._seg_len)])
+        if math.isnan(self.cost):
+            self.cost = self.length
+
+    # ------------------------------------------------------------------ geometry
+    @property
+    def length(self) -> float:
+        """Length of the polyline [m]."""
+        return float(self._s0[-1])
+
+    @property
+    def start(self) -> FloatArray:
+        """First point [m]."""
+        return self.points[0].copy()
+
+    @property
+    def end(self) -> FloatArray:
+        """Last point [m]."""
+        return self.points[-1].copy()
+
+    def _clamp(self, s: FloatArray) -> FloatArray:
+        return np.clip(s, 0.0, np.inf if self.open_end else self.length)
+
+    def _segment(self, s: FloatArray) -> NDArray[np.int64]:
+        j = np.searchsorted(self._s0, s, side="right") - 1
+        return np.clip(j, 0, len(self._seg_len) - 1)
+
+    def point(self, s: ArrayLike) -> FloatArray:
+        """Point(s) at arc length(s) ``s`` [m]: shape (2,) for a scalar, (K, 2) for (K,)."""
+        ss = self._clamp(np.asarray(s, dtype=float))
+        j = self._segment(ss)
+        return self.points[j] + (ss - self._s0[j])[..., None] * self._tan[j]
+
+    def tangent(self, s: ArrayLike) -> FloatArray:
+        """Unit tangent(s) at ``s`` [m] (of the segment that starts at or before s)."""
+        ss = self._clamp(np.asarray(s, dtype=float))
+        return self._tan[self._segment(ss)]
+
+    def heading(self, s: ArrayLike) -> FloatArray:
+        """Heading(s) of the tangent at ``s`` [rad]."""
+        t = self.tangent(s)
+        return np.arctan2(t[..., 1], t[..., 0])
+
+    def project(self, p: ArrayLike) -> FloatArray:
+        """Arc length(s) [m] of the nearest route point to ``p`` (2,) or (K, 2) (float for (2,)).
+        With ``open_end`` the last segment continues beyond the end."""
+        pts = np.asarray(p, dtype=float)
+        single = pts.ndim == 1
+        P = pts.reshape(-1, 2)
+        a = self.points[:-1]
+        rel = P[:, None, :] - a[None, :, :]  # (K, S, 2)
+        u = np.einsum("ksi,si->ks", rel, self._tan)
+        hi = np.broadcast_to(self._seg_len, u.shape).copy()
+        if self.open_end:
+            hi[:, -1] = np.inf
+        u = np.clip(u, 0.0, hi)
+        d = rel - u[..., None] * self._tan[None, :, :]
+        dist = np.einsum("ksi,ksi->ks", d, d)
+        j = np.argmin(dist, axis=1)
+        s = self._s0[j] + u[np.arange(len(j)), j]
+        return s[0] if single else s
+
+    def distance(self, p: ArrayLike) -> FloatArray:
+        """Distance(s) [m] of ``p`` (2,) or (K, 2) to the route (its extension with open_end)."""
+        pts = np.asarray(p, dtype=float)
+        q = self.point(self.project(pts))
+        return np.hypot(*(pts - q).T) if pts.ndim > 1 else float(np.hypot(*(pts - q)))
+
+    def extended(self, length: float) -> Route:
+        """A copy whose last segment is longer by ``length`` [m] (>= 0)."""
+        if not (length >= 0.0 and math.isfinite(length)):
+            raise ConfigurationError(f"extended: length must be finite and >= 0 m, got {length}")
+        pts = self.points.copy()
+        pts[-1] = pts[-1] + length * self._tan[-1]
+        return Route(self.label, self.kind, pts, self.signature, self.open_end,
+                     self.reconfiguration, self.min_gap, self.cost + length)
+
+    def sample(self, spacing: float) -> FloatArray:
+        """Points every ``spacing`` [m] along the route (both ends and every vertex included)."""
+        if not spacing > 0.0:
+            raise ConfigurationError(f"sample: spacing must be > 0 m, got {spacing}")
+        s = np.concatenate([np.linspace(a, b, max(2, math.ceil((b - a) / spacing) + 1))
+                            for a, b in zip(self._s0[:-1], self._s0[1:])])
+        return self.point(np.unique(s))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (label, kind, length, cost, min_gap, points)."""
+        return {"label": self.label, "kind": self.kind, "length": self.length,
+                "cost": self.cost, "min_gap": self.min_gap,
+                "points": self.points.tolist()}
