@@ -90,9 +90,12 @@ def dilate(
     *,
     lookahead: float,
     arc_segments: int,
+    orientation: float = 0.0,
 ) -> Pieces:
     """The C-obstacle pieces of every (body, obstacle) pair that heights allow to touch, for a
-    3-D clearance ``clearance`` [m]; moving obstacles swept over ``lookahead`` [s] from t = 0."""
+    3-D clearance ``clearance`` [m]; moving obstacles swept over ``lookahead`` [s] from t = 0.
+    The polygons of round pieces (a point dilated) have a vertex at angle ``orientation``
+    [rad] (the travel heading: the pieces then turn with the scenario)."""
     coords: list[FloatArray] = []
     owners: list[int] = []
     radii: list[float] = []
@@ -113,8 +116,19 @@ def dilate(
     sizes = [len(c) for c in coords]
     pts = shapely.multipoints(np.concatenate(coords),
                               indices=np.repeat(np.arange(len(sizes)), sizes))
-    polys = shapely.buffer(shapely.convex_hull(pts), _circumscribed(radii, arc_segments),
-                           quad_segs=arc_segments)
+    hulls = shapely.convex_hull(pts)
+    dist = _circumscribed(radii, arc_segments)
+    polys = shapely.buffer(hulls, dist, quad_segs=arc_segments)
+    # GEOS starts the circle of a point at angle 0: start it at the travel heading instead, so
+    # that the result turns with the scenario (and is mirror-symmetric about the travel line),
+    # and every heading range gives the same polygon (nested C-obstacles)
+    dots = np.flatnonzero(shapely.get_type_id(hulls) == 0)
+    if len(dots):
+        k = 4 * arc_segments
+        ang = orientation + 2.0 * math.pi * np.arange(k) / k
+        ring = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        xy = shapely.get_coordinates(hulls[dots])
+        polys[dots] = shapely.polygons(xy[:, None, :] + dist[dots, None, None] * ring[None])
     keep = ~shapely.is_empty(polys)
     return Pieces(polys[keep], np.asarray(owners, dtype=np.int64)[keep])
 

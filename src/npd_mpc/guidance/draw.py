@@ -45,9 +45,9 @@ def draw_guidance(plan: GuidancePlan, world: World, ax: Any = None) -> Any:
         label = None
     label = "obstacles"
     for o in world.obstacles:
-        core, r = o.footprint(plan.t)
+        core, radius = o.footprint(plan.t)
         foot = shapely.MultiPoint(core).convex_hull
-        foot = foot.buffer(r, quad_segs=16) if r > 0 else foot
+        foot = foot.buffer(radius, quad_segs=16) if radius > 0 else foot
         _fill(ax, foot, facecolor="0.35", alpha=0.9, edgecolor="k", lw=0.8, label=label)
         label = None
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]

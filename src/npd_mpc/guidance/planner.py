@@ -88,9 +88,11 @@ class GuidancePlan:
     (``build``: footprint, C-obstacles and graph when (re)built; ``scene``: moving obstacles;
     ``search``; ``line``: the feasibility test); ``c_obstacles`` the C-obstacle components
     (shapely polygons: the static ones, then the moving ones for the window from ``t``) for the
-    travel headings ``heading +- heading_spread`` [rad] (every route was certified for a range
-    that contains it, so it does not cross them either), ``c_owners`` the obstacle indices in
-    each; ``heading_ranges`` the heading ranges searched (relative to ``heading``, rad).
+    first heading range searched (``heading_ranges[0]``, relative to ``heading`` [rad]), the
+    narrowest: a route certified for a wider range avoids that range's C-obstacles
+    (:attr:`Route.c_obstacles`), which contain these up to the polygonisation of their arcs
+    (1/cos(pi / (4 arc_segments)) - 1 of the dilation radius); ``c_owners`` the obstacle
+    indices in each; ``heading_ranges`` the heading ranges searched.
     """
 
     routes: list[Route]
@@ -288,7 +290,7 @@ class Guidance:
         fp = Footprint.build(self.team, self.world, q, self.heading + 0.5 * (rng[0] + rng[1]),
                              0.5 * (rng[1] - rng[0]), st.heading_tolerance)
         pieces = dilate(fp, self.world.obstacles, self._clearance, lookahead=st.lookahead,
-                        arc_segments=st.arc_segments)
+                        arc_segments=st.arc_segments, orientation=self.heading)
         moves = np.array([self.world.obstacles[o].velocity != (0.0, 0.0)
                           for o in pieces.owner.tolist()], dtype=bool)
         fixed = dataclasses.replace(pieces, polys=pieces.polys[~moves], owner=pieces.owner[~moves])
@@ -392,6 +394,7 @@ class Guidance:
                 hi = max(rel_now, float(rel.max()))
                 if lo >= rng[0] - 1e-9 and hi <= rng[1] + 1e-9:
                     r.headings = (self.heading + rng[0], self.heading + rng[1])
+                    r.c_obstacles = scene.parts
                     if r.label not in found:
                         found[r.label] = r
                         need[r.label] = (lo, hi)
@@ -710,16 +713,18 @@ class Guidance:
             return None, "no time left"
         line = Route("line", "line", np.vstack([self.origin, end]), (), open_end=not self.targets,
                      direction=v / self.speed)
-        off = line.distance(p)
+        off = float(line.distance(p))
         if off > self.settings.line_tolerance:
             return None, f"the object centre is {off:.2f} m off the commanded line"
-        sweep = left if not self.targets else min(left, max(line.length - line.project(p), 0.0)
-                                                   / self.speed)
+        along = float(line.project(p))
+        sweep = left if not self.targets else min(left, max(line.length - along, 0.0) / self.speed)
         report = self._feasibility(q, v, t, sweep)
         if not report.feasible:
             return None, report.reason
         line.reconfiguration = report
-        line.cost = max(line.length - float(line.project(p)), 0.0) + off
+        line.headings = (self.heading, self.heading)
+        line.c_obstacles = scene.parts
+        line.cost = max(line.length - along, 0.0) + off
         line.min_gap = self._gap(scene, line)
         return line, ""
 

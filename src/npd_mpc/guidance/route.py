@@ -53,6 +53,9 @@ class Route:
     headings:
         (low, high) travel headings [rad] the C-obstacles the route was certified against were
         built for (the platforms' headings along the route lie within).
+    c_obstacles:
+        Those C-obstacle components (shapely polygons; the line candidate: the plan's). A
+        route does not enter them; it may touch them (shortest routes bend at their corners).
     cost:
         What the routes are sorted by [m]: the length still to drive (for the line: along the
         line from the current projection, plus the cross-track distance).
@@ -67,6 +70,7 @@ class Route:
     min_gap: float = math.inf
     cost: float = math.nan
     headings: tuple[float, float] = (-math.pi, math.pi)
+    c_obstacles: list[Any] = field(default_factory=list, repr=False)
     direction: FloatArray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
@@ -127,8 +131,9 @@ class Route:
         t = self.tangent(s)
         return np.arctan2(t[..., 1], t[..., 0])
 
-    def project(self, p: ArrayLike) -> FloatArray:
-        """Arc length(s) [m] of the nearest route point to ``p`` (2,) or (K, 2) (float for (2,)).
+    def project(self, p: ArrayLike) -> Any:
+        """Arc length(s) [m] of the nearest route point to ``p``: a float for (2,), an array for
+        (K, 2).
         With ``open_end`` the last segment continues beyond the end."""
         pts = np.asarray(p, dtype=float)
         single = pts.ndim == 1
@@ -144,10 +149,11 @@ class Route:
         dist = np.einsum("ksi,ksi->ks", d, d)
         j = np.argmin(dist, axis=1)
         s = self._s0[j] + u[np.arange(len(j)), j]
-        return s[0] if single else s
+        return float(s[0]) if single else s
 
-    def distance(self, p: ArrayLike) -> FloatArray:
-        """Distance(s) [m] of ``p`` (2,) or (K, 2) to the route (its extension with open_end)."""
+    def distance(self, p: ArrayLike) -> Any:
+        """Distance(s) [m] of ``p`` (2,) or (K, 2) to the route (its extension with open_end): a
+        float or a (K,) array."""
         pts = np.asarray(p, dtype=float)
         q = self.point(self.project(pts))
         return np.hypot(*(pts - q).T) if pts.ndim > 1 else float(np.hypot(*(pts - q)))
@@ -159,7 +165,8 @@ class Route:
         pts = self.points.copy()
         pts[-1] = pts[-1] + length * self._tan[-1]
         return Route(self.label, self.kind, pts, self.signature, self.open_end,
-                     self.reconfiguration, self.min_gap, self.cost + length)
+                     self.reconfiguration, self.min_gap, self.cost + length, self.headings,
+                     self.c_obstacles)
 
     def sample(self, spacing: float) -> FloatArray:
         """Points every ``spacing`` [m] along the route (both ends and every vertex included)."""
