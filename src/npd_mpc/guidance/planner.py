@@ -58,7 +58,7 @@ from ..team import DOF_PER_ROBOT, Team
 from .cspace import CObstacles, dilate
 from .footprint import Footprint, posture_key
 from .graph import Edges, Graph, bitangent_matrix, crosses_ray, supports
-from .route import Route
+from .route import Route, RouteKind
 from .settings import GuidanceSettings
 
 FloatArray = NDArray[np.float64]
@@ -158,6 +158,39 @@ class _Scene:
         if self.parts_tree is None:
             return []
         return self.parts_tree.query(shapely.Point(p), predicate="within").tolist()
+
+
+@dataclass
+class _Frame:
+    """What routes are classified by: a reference point inside every component (on the straight
+    segment for the blocking ones), which components block (nearest first) and their owners."""
+
+    refs: FloatArray
+    blocking: NDArray[np.bool_]
+    blockers: list[int]
+    owners: list[tuple[int, ...]]
+
+    def classify(self, poly: FloatArray) -> tuple[tuple[int, ...], str, RouteKind]:
+        """(signature, label, kind) of a polyline: its winding class about every reference
+        point (floor(theta / 2 pi) for a blocking component: -1 passes left of it, 0 right;
+        else the turns relative to the straight segment between its end points)."""
+        if not len(self.refs):
+            return (), "direct", "direct"
+        rel = poly[None, :, :] - self.refs[:, None, :]
+        ang = np.arctan2(rel[..., 1], rel[..., 0])
+        theta = _wrap(np.diff(ang, axis=1)).sum(axis=1)
+        base = _wrap(ang[:, -1] - ang[:, 0])
+        cls = np.where(self.blocking, np.floor(theta / (2 * math.pi)),
+                       np.round((theta - base) / (2 * math.pi))).astype(int)
+        sig = tuple(cls.tolist())
+        if not self.blockers:  # "direct": the straight segment itself
+            kind: RouteKind = "direct" if len(poly) == 2 else "detour"
+            return sig, kind, kind
+        sides = ["left" if cls[k] == -1 else "right" if cls[k] == 0 else "around"
+                 for k in self.blockers]
+        label = ", ".join(f"{side} of {_names(self.owners[k])}"
+                          for side, k in zip(sides, self.blockers))
+        return sig, label, "detour"
 
 
 def _vec2(name: str, value: ArrayLike) -> FloatArray:
@@ -366,11 +399,12 @@ class Guidance:
         base = self._base_range()
         rng = self._range if self._range is not None else base
         tried: list[tuple[float, float]] = []
-        found: dict[str, Route] = {}
-        need: dict[str, tuple[float, float]] = {}
+        found: dict[tuple[int, ...], Route] = {}
+        need: dict[tuple[int, ...], tuple[float, float]] = {}
         target: FloatArray | None = None
         reason = ""
         first_scene: _Scene | None = None
+        first_frame: _Frame | None = None
         while True:
             tried.append(rng)
             sv = self._statics.get(rng)
@@ -383,22 +417,26 @@ class Guidance:
             scene = self._scene(sv, t)
             t2 = time.perf_counter()
             timings["scene"] += 1e3 * (t2 - t1)
-            routes, tgt, why = self._search(scene, p, budget)
+            routes, tgt, why, frame = self._search(scene, p, budget)
             timings["search"] += 1e3 * (time.perf_counter() - t2)
             if first_scene is None:
-                first_scene, target, reason = scene, tgt, why
+                first_scene, first_frame, target, reason = scene, frame, tgt, why
             missing: list[tuple[float, float]] = []
             for r in routes:
                 rel = _wrap(np.arctan2(*np.diff(r.points, axis=0).T[::-1]) - self.heading)
                 lo = min(rel_now, float(rel.min()))
                 hi = max(rel_now, float(rel.max()))
+                # classified in the first (narrowest) range's frame, so classes and labels
+                # agree between ranges
+                assert first_frame is not None
+                r.signature, r.label, r.kind = first_frame.classify(r.points)
                 if lo >= rng[0] - 1e-9 and hi <= rng[1] + 1e-9:
                     r.headings = (self.heading + rng[0], self.heading + rng[1])
                     r.c_obstacles = scene.parts
-                    if r.label not in found:
-                        found[r.label] = r
-                        need[r.label] = (lo, hi)
-                elif r.label not in found:
+                    if r.signature not in found:
+                        found[r.signature] = r
+                        need[r.signature] = (lo, hi)
+                elif r.signature not in found:
                     missing.append((lo, hi))
             if not missing or len(tried) >= MAX_RANGES:
                 break
@@ -409,8 +447,8 @@ class Guidance:
         kept = sorted(found.values(), key=lambda r: r.length)[: self.settings.max_routes]
         routes = list(kept)
         if kept:  # the next plan starts from the narrowest range that covers these routes
-            lo = min(need[r.label][0] for r in kept)
-            hi = max(need[r.label][1] for r in kept)
+            lo = min(need[r.signature][0] for r in kept)
+            hi = max(need[r.signature][1] for r in kept)
             self._range = self._grow(base, lo, hi) if (lo < base[0] or hi > base[1]) else base
         assert first_scene is not None
         if not routes and not reason:
@@ -453,13 +491,13 @@ class Guidance:
 
     # ------------------------------------------------------------------ search
     def _search(self, scene: _Scene, p: FloatArray, budget: float
-                ) -> tuple[list[Route], FloatArray | None, str]:
+                ) -> tuple[list[Route], FloatArray | None, str, _Frame]:
         """Routes from ``p`` to the current target(s) in the scene, within ``budget`` [m]."""
         start, depth = self._escape(scene, p)
         legs = self._leg_targets(scene, start, budget)
         if legs is None:
             return [], None, ("the target lies inside the C-obstacles and no free point of the "
-                              "commanded line near it is reachable")
+                              "commanded line near it is reachable"), self._frame(scene, [])
         target = legs[0]
         pts = np.vstack([scene.nodes, start, target])
         graph, checked = self._graph(scene, pts, start, target)
@@ -498,8 +536,8 @@ class Guidance:
         if len(legs) > 1:
             tail = self._tail(scene, legs)
             if tail is None:
-                return [], target, "a later waypoint cannot be reached"
-        refs, kinds = self._references(scene, blockers)
+                return [], target, "a later waypoint cannot be reached", self._frame(scene, [])
+        frame = self._frame(scene, blockers)
         routes: dict[tuple[int, ...], Route] = {}
         for path in paths:
             poly = pts[path]
@@ -507,17 +545,10 @@ class Guidance:
                 poly = np.vstack([poly, tail[1:]])
             if depth > 0.0:
                 poly = np.vstack([p, poly])
-            sig, sides = self._signature(poly, refs, kinds, p if depth > 0 else start, target)
+            sig, label, kind = frame.classify(poly)
             if sig in routes:
                 continue
-            if not blockers:
-                label, kind = "direct", "direct"
-            else:
-                label = ", ".join(f"{sides[k]} of {_names(scene.owners[k])}"
-                                  for _, k, _ in blockers)
-                kind = "detour"
-            route = Route(label, kind, poly, sig, open_end=not self.targets,  # type: ignore[arg-type]
-                          direction=d)
+            route = Route(label, kind, poly, sig, open_end=not self.targets, direction=d)
             if route.length > budget + 1e-9:
                 continue
             route.min_gap = -depth if depth > 0 else self._gap(scene, route)
@@ -528,7 +559,7 @@ class Guidance:
             f"{budget:.2f} m drivable in the time left at "
             f"{max(self.settings.max_speed, self.speed):.2f} m/s"
             if math.isfinite(reach) else "no free route to the target")
-        return out, target, why
+        return out, target, why, frame
 
     def _graph(self, scene: _Scene, pts: FloatArray, a: FloatArray, b: FloatArray
                ) -> tuple[Graph, NDArray[np.bool_]]:
@@ -654,35 +685,16 @@ class Guidance:
             pts_out.append(pts[path][1:])
         return np.vstack(pts_out)
 
-    def _references(self, scene: _Scene, blockers: Sequence[tuple[float, int, FloatArray]]
-                    ) -> tuple[FloatArray, NDArray[np.bool_]]:
-        """A point inside every component (on the straight segment for the blocking ones) and
-        which components block."""
+    @staticmethod
+    def _frame(scene: _Scene, blockers: Sequence[tuple[float, int, FloatArray]]) -> _Frame:
+        """The classification frame of a scene with these blockers (nearest first)."""
         refs = np.array([np.asarray(shapely.get_coordinates(
             shapely.point_on_surface(g)))[0] for g in scene.parts]).reshape(-1, 2)
-        kinds = np.zeros(len(scene.parts), dtype=bool)
+        blocking = np.zeros(len(scene.parts), dtype=bool)
         for _, k, mid in blockers:
             refs[k] = mid
-            kinds[k] = True
-        return refs, kinds
-
-    @staticmethod
-    def _signature(poly: FloatArray, refs: FloatArray, blocking: NDArray[np.bool_],
-                   start: FloatArray, target: FloatArray) -> tuple[tuple[int, ...], dict[int, str]]:
-        """Winding class of the polyline about every reference point: floor(theta / 2 pi) for a
-        blocking component (-1: passes left of it, 0: right), else the number of turns relative
-        to the straight segment."""
-        if not len(refs):
-            return (), {}
-        rel = poly[None, :, :] - refs[:, None, :]
-        ang = np.arctan2(rel[..., 1], rel[..., 0])
-        theta = _wrap(np.diff(ang, axis=1)).sum(axis=1)
-        base = _wrap(np.arctan2(*(target - refs).T[::-1]) - np.arctan2(*(start - refs).T[::-1]))
-        cls = np.where(blocking, np.floor(theta / (2 * math.pi)),
-                       np.round((theta - base) / (2 * math.pi))).astype(int)
-        sides = {k: ("left" if cls[k] == -1 else "right" if cls[k] == 0 else "around")
-                 for k in np.flatnonzero(blocking).tolist()}
-        return tuple(cls.tolist()), sides
+            blocking[k] = True
+        return _Frame(refs, blocking, [k for _, k, _ in blockers], list(scene.owners))
 
     @staticmethod
     def _gap(scene: _Scene, route: Route) -> float:
