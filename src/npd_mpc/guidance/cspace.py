@@ -222,9 +222,13 @@ class CObstacles:
         return cls.build(parts, owners, list(pieces.polys) + fills)
 
     @classmethod
-    def hull(cls, pieces: Any, owner: int) -> CObstacles:
-        """One convex component: the hull of ``pieces`` (a moving obstacle)."""
-        h = shapely.convex_hull(shapely.GeometryCollection(list(pieces)))
+    def hull(cls, pieces: Any, owner: int, orientation: float = 0.0, sides: int = 24
+             ) -> CObstacles:
+        """One convex component around ``pieces`` (a moving obstacle): the polygon of ``sides``
+        supporting lines of their convex hull (normals every 2 pi / sides from ``orientation``
+        [rad]), which contains the hull and has few corners to route around."""
+        pts = shapely.get_coordinates(shapely.convex_hull(shapely.GeometryCollection(list(pieces))))
+        h = circumscribed(pts, orientation, sides)
         return cls.build([h], [(owner,)], [h])
 
     def translated(self, offset: FloatArray) -> CObstacles:
@@ -243,6 +247,20 @@ class CObstacles:
         if self.tree is not None and len(lines):
             out[self.tree.query(lines, predicate="intersects")[0]] = True
         return out
+
+
+def circumscribed(points: FloatArray, orientation: float, sides: int) -> Any:
+    """The convex polygon bounded by the ``sides`` supporting lines of ``points`` (M, 2) with
+    outward normals at ``orientation + 2 pi k / sides``: it contains their convex hull and
+    exceeds it by at most 1/cos(pi / sides) - 1 of its width."""
+    ang = orientation + 2.0 * math.pi * np.arange(sides) / sides
+    n = np.stack([np.cos(ang), np.sin(ang)], axis=1)  # (K, 2)
+    h = (points @ n.T).max(axis=0)  # (K,) support values
+    n2, h2 = np.roll(n, -1, axis=0), np.roll(h, -1)
+    det = n[:, 0] * n2[:, 1] - n[:, 1] * n2[:, 0]
+    x = (h * n2[:, 1] - h2 * n[:, 1]) / det
+    y = (n[:, 0] * h2 - n2[:, 0] * h) / det
+    return shapely.Polygon(np.stack([x, y], axis=1))
 
 
 def convex_corners(parts: Any) -> tuple[FloatArray, FloatArray, FloatArray]:

@@ -17,10 +17,12 @@ per body (:class:`BodyFootprint`): which bodies an obstacle can touch is decided
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 import numpy as np
+import shapely
 from numpy.typing import NDArray
 
 from ..geometry import World
@@ -35,8 +37,8 @@ __all__ = ["BodyFootprint", "Footprint", "posture_key"]
 class BodyFootprint:
     """One body over the heading range, relative to p_c.
 
-    ``points`` (M, 2) [m]: the core's vertices at every sampled heading (their convex hull plus
-    ``radius`` [m] covers the body's footprint at every heading of the range); ``z0``, ``z1`` [m]
+    ``points`` (M, 2) [m]: the vertices of the convex hull of the core at every sampled heading
+    (that hull plus ``radius`` [m] covers the body's footprint at every heading of the range); ``z0``, ``z1`` [m]
     its vertical extent and ``ball`` [m] its ball radius (capsule links), as in the rounded prisms
     of :mod:`npd_mpc.geometry.analytic`.
     """
@@ -114,6 +116,14 @@ class Footprint:
                 sag = rho * (1.0 - cos_h) if len(psis) > 1 else 0.0
             bodies.append(BodyFootprint(kind, int(i), pts, float(r2) + sag, float(z0), float(z1),
                                         float(ball)))
+        # keep only the hull vertices of each body's points (the dilation sums them with every
+        # obstacle vertex)
+        counts = [len(b.points) for b in bodies]
+        hulls = shapely.convex_hull(shapely.multipoints(
+            np.concatenate([b.points for b in bodies]),
+            indices=np.repeat(np.arange(len(bodies)), counts)))
+        bodies = [dataclasses.replace(b, points=np.unique(shapely.get_coordinates(h), axis=0))
+                  for b, h in zip(bodies, hulls)]
         return cls(tuple(bodies), float(heading), spread, psis)
 
 

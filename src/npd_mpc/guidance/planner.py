@@ -28,8 +28,9 @@ platforms swing between consecutive headings, so the whole interval counts). A r
 further is planned again with C-obstacles for the range grown to cover it (snapped outward to
 ``RANGE_STEP``, with ``RANGE_PAD`` to spare), until every route is certified or
 :data:`MAX_RANGES` ranges were tried; a route keeps the narrowest range that certified it. The
-next plan starts from the narrowest range that covers the routes kept, so a re-plan usually
-searches one range.
+next plan starts from the last range if it covers the routes kept (or from the narrowest one that
+does, when that is narrower by more than ``RANGE_PAD`` on a side), so a re-plan usually searches
+one range, already built.
 
 Cost: per heading range the static part (footprint, C-obstacles of the static obstacles, graph
 between their corners) is built once and kept until the arm postures change by more than
@@ -329,7 +330,7 @@ class Guidance:
         fixed = dataclasses.replace(pieces, polys=pieces.polys[~moves], owner=pieces.owner[~moves])
         static = CObstacles.static(fixed, st.closing, st.arc_segments)
         moving = [(np.asarray(self.world.obstacles[o].velocity, dtype=float),
-                   CObstacles.hull(pieces.of(o), o))
+                   CObstacles.hull(pieces.of(o), o, self.heading))
                   for o in dict.fromkeys(pieces.owner[moves].tolist())]
         ok = bitangent_matrix(static.nodes, static.cones, static.nodes, static.cones)
         i, j = np.nonzero(np.triu(ok, 1))
@@ -446,10 +447,14 @@ class Guidance:
             rng = grown
         kept = sorted(found.values(), key=lambda r: r.length)[: self.settings.max_routes]
         routes = list(kept)
-        if kept:  # the next plan starts from the narrowest range that covers these routes
+        if kept:  # the next plan starts from a range that covers these routes: the last one
+            # searched, or a narrower one when that is narrower by more than RANGE_PAD a side
             lo = min(need[r.signature][0] for r in kept)
             hi = max(need[r.signature][1] for r in kept)
-            self._range = self._grow(base, lo, hi) if (lo < base[0] or hi > base[1]) else base
+            tight = self._grow(base, lo, hi) if (lo < base[0] or hi > base[1]) else base
+            wide = rng if (lo >= rng[0] and hi <= rng[1]) else tight
+            loose = (tight[0] - wide[0] > RANGE_PAD + 1e-9 or wide[1] - tight[1] > RANGE_PAD + 1e-9)
+            self._range = tight if loose else wide
         assert first_scene is not None
         if not routes and not reason:
             reason = ("every route turns further than the heading ranges searched "
@@ -708,6 +713,8 @@ class Guidance:
     def _line(self, q: FloatArray, p: FloatArray, t: float, left: float, scene: _Scene
               ) -> tuple[Route | None, str]:
         """The 'line' candidate and a note on why there is none."""
+        if not self.settings.line_candidate:
+            return None, "line_candidate is off"
         if len(self.targets) > 1:
             return None, "waypoints: no single commanded line"
         assert self.origin is not None

@@ -74,6 +74,11 @@ class GuidanceSettings(BaseModel):
         description="Object-centre speed the local planner can reach [m/s] (the MPC's u_max): "
         "routes longer than max_speed times the time left are dropped.",
     )
+    line_candidate: bool = Field(
+        default=True,
+        description="Offer the 'line' candidate (runs the analytic feasibility test, tens to "
+        "hundreds of ms on the first plan).",
+    )
     line_tolerance: float = Field(
         default=0.3,
         gt=0.0,
