@@ -239,6 +239,34 @@ def test_wall_no_route_within_reach():
     assert "no route within reach" in plan.reason
 
 
+def test_arm_behind_platform():
+    """thesis-swing: robot 0 holds the object behind its platform (X_0 < 0); settled, it trails
+    at psi + pi. Both detours keep the formation (so settled) clear of a big cylinder."""
+    data = load_scenario("thesis-swing").model_dump(mode="json")
+    data.update(duration=16.0, obstacles=[cylinder(7.0, -0.2, 1.0)])
+    sc = scenario_from_dict(data)
+    assert sc.build_team().arm_body(sc.q0_array())[0, 0] < 0.0
+    _, plan, team, world, q = plan_of(sc)
+    assert {r.label for r in plan.routes} == {"left of obstacle 0", "right of obstacle 0"}
+    for r in plan.routes:
+        assert physical_clearance(team, world, q, r, spacing=0.2) >= MARGIN
+
+
+def test_footprint_rebuilt_only_when_postures_change():
+    sc = thesis_with([cylinder(7.0, -0.2, 1.0)])
+    g, plan, team, world, q = plan_of(sc)
+    assert plan.timings["build"] > 0.0
+    moved = q.copy()
+    moved[0::5] += 0.5  # a rigid translation: same postures, no rebuild
+    assert g.plan(moved, 0.5).timings["build"] == 0.0
+    bent = q.copy()
+    bent[3] += 0.01  # below posture_tolerance (0.02 rad)
+    assert g.plan(bent, 0.6).timings["build"] == 0.0
+    bent[3] += 0.2  # robot 0's shoulder turned: the footprint is rebuilt
+    again = g.plan(bent, 0.7)
+    assert again.timings["build"] > 0.0 and again.routes
+
+
 # ------------------------------------------------------------------------------ invariances
 def test_rotated_scenario_rotates_routes():
     sc = thesis_with([cylinder(7.0, -0.2, 1.0)])
