@@ -32,44 +32,40 @@ next plan starts from the last range if it covers the routes kept (or from the n
 does, when that is narrower by more than ``RANGE_PAD`` on a side), so a re-plan usually searches
 one range, already built.
 
-Cost: per heading range the static part (footprint, C-obstacles of the static obstacles, graph
-between their corners) is built once and kept until the arm postures change by more than
-``posture_tolerance``. A re-plan translates the moving obstacles' swept C-obstacles (built once in
-their own frame), removes the cached edges they cut, adds their corners, connects the start and
-target and runs a few Dijkstra searches (scipy.sparse.csgraph).
+Cost: per heading range the static part (:class:`~.scene.StaticPart`: footprint, C-obstacles of
+the static obstacles, graph between their corners) is built once and kept until the arm postures
+change by more than ``posture_tolerance``. A re-plan translates the moving obstacles' swept
+C-obstacles (built once in their own frame), removes the cached edges they cut, adds their
+corners, connects the start and target and runs a few Dijkstra searches (scipy.sparse.csgraph).
+The line candidate's feasibility test is cached (:mod:`.line`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import shapely
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import ConfigurationError
-from ..feasibility import FeasibilityReport, feasibility_test
 from ..geometry import World
 from ..team import DOF_PER_ROBOT, Team
-from .cspace import CObstacles, dilate
-from .footprint import Footprint, posture_key
-from .graph import Edges, Graph, bitangent_matrix, crosses_ray, supports
-from .route import Route, RouteKind
+from .footprint import posture_key
+from .homotopy import Frame, barrier_masks, wrap
+from .line import LineCandidate
+from .route import Route
+from .scene import Scene, StaticPart
 from .settings import GuidanceSettings
 
 FloatArray = NDArray[np.float64]
 
-#: A start inside a C-obstacle is moved this far beyond the nearest boundary point [m].
-ESCAPE = 1e-3
 #: Heading ranges are grown in steps of this [rad] (so that they can be cached).
 RANGE_STEP = 0.1
 #: A grown heading range covers the route's headings with this much to spare [rad].
-RANGE_PAD = 0.25
+RANGE_PAD = 0.3
 #: Largest number of heading ranges searched per plan.
 MAX_RANGES = 4
 #: Heading ranges whose static part is kept (the oldest is dropped).
@@ -120,80 +116,6 @@ class GuidancePlan:
         return next((r for r in self.routes if r.label == label), None)
 
 
-@dataclass
-class _Static:
-    """Everything that does not change while the arm postures stay put."""
-
-    footprint: Footprint
-    static: CObstacles
-    moving: list[tuple[FloatArray, CObstacles]]  # (velocity, hull at t = 0) per moving obstacle
-    edges: Edges
-    edge_tree: Any
-    ms: float
-
-
-@dataclass
-class _Scene:
-    """The C-obstacles and the graph at one query time."""
-
-    parts: list[Any]
-    owners: list[tuple[int, ...]]
-    nodes: FloatArray
-    cones: FloatArray
-    edges: Edges  # checked: free of every C-obstacle
-    extra: Edges  # unchecked candidates (to and between the moving obstacles' corners)
-    static: CObstacles
-    moving_tree: Any  # STRtree of the moving obstacles' hulls at this time (or None)
-    parts_tree: Any
-    t: float
-
-    def blocked(self, lines: Any) -> NDArray[np.bool_]:
-        """(E,) True where a segment enters a C-obstacle (static or moving)."""
-        out = self.static.blocked(lines)
-        if self.moving_tree is not None and len(lines):
-            out[self.moving_tree.query(lines, predicate="intersects")[0]] = True
-        return out
-
-    def inside(self, p: FloatArray) -> list[int]:
-        """The components whose interior contains point ``p``."""
-        if self.parts_tree is None:
-            return []
-        return self.parts_tree.query(shapely.Point(p), predicate="within").tolist()
-
-
-@dataclass
-class _Frame:
-    """What routes are classified by: a reference point inside every component (on the straight
-    segment for the blocking ones), which components block (nearest first) and their owners."""
-
-    refs: FloatArray
-    blocking: NDArray[np.bool_]
-    blockers: list[int]
-    owners: list[tuple[int, ...]]
-
-    def classify(self, poly: FloatArray) -> tuple[tuple[int, ...], str, RouteKind]:
-        """(signature, label, kind) of a polyline: its winding class about every reference
-        point (floor(theta / 2 pi) for a blocking component: -1 passes left of it, 0 right;
-        else the turns relative to the straight segment between its end points)."""
-        if not len(self.refs):
-            return (), "direct", "direct"
-        rel = poly[None, :, :] - self.refs[:, None, :]
-        ang = np.arctan2(rel[..., 1], rel[..., 0])
-        theta = _wrap(np.diff(ang, axis=1)).sum(axis=1)
-        base = _wrap(ang[:, -1] - ang[:, 0])
-        cls = np.where(self.blocking, np.floor(theta / (2 * math.pi)),
-                       np.round((theta - base) / (2 * math.pi))).astype(int)
-        sig = tuple(cls.tolist())
-        if not self.blockers:  # "direct": the straight segment itself
-            kind: RouteKind = "direct" if len(poly) == 2 else "detour"
-            return sig, kind, kind
-        sides = ["left" if cls[k] == -1 else "right" if cls[k] == 0 else "around"
-                 for k in self.blockers]
-        label = ", ".join(f"{side} of {_names(self.owners[k])}"
-                          for side, k in zip(sides, self.blockers))
-        return sig, label, "detour"
-
-
 def _vec2(name: str, value: ArrayLike) -> FloatArray:
     try:
         v = np.asarray(value, dtype=float).reshape(-1)
@@ -202,16 +124,6 @@ def _vec2(name: str, value: ArrayLike) -> FloatArray:
     if v.shape != (2,) or not np.all(np.isfinite(v)):
         raise ConfigurationError(f"{name} must be a finite (x, y) pair, got {value!r}")
     return v
-
-
-def _wrap(a: Any) -> Any:
-    return (np.asarray(a) + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _names(owners: tuple[int, ...]) -> str:
-    if len(owners) == 1:
-        return f"obstacle {owners[0]}"
-    return "obstacles " + "+".join(str(o) for o in owners)
 
 
 class Guidance:
@@ -299,10 +211,9 @@ class Guidance:
         self._clearance = self.margin + self.settings.inflation
         self._leg = 0
         self._key: FloatArray | None = None
-        self._statics: dict[tuple[float, float], _Static] = {}
+        self._statics: dict[tuple[float, float], StaticPart] = {}
         self._range: tuple[float, float] | None = None  # the heading range to search first
-        self._feas: tuple[FeasibilityReport, float, FloatArray] | None = None
-        self._moving = any(o.velocity != (0.0, 0.0) for o in world.obstacles)
+        self._line = LineCandidate(team, world, self.settings, self.feasibility_params)
 
     # ------------------------------------------------------------------ static part
     @property
@@ -317,60 +228,6 @@ class Guidance:
     def _base_range(self) -> tuple[float, float]:
         s = self.settings.heading_spread
         return (-s, s)
-
-    def _build(self, q: FloatArray, rng: tuple[float, float]) -> _Static:
-        t0 = time.perf_counter()
-        st = self.settings
-        fp = Footprint.build(self.team, self.world, q, self.heading + 0.5 * (rng[0] + rng[1]),
-                             0.5 * (rng[1] - rng[0]), st.heading_tolerance)
-        pieces = dilate(fp, self.world.obstacles, self._clearance, lookahead=st.lookahead,
-                        arc_segments=st.arc_segments, orientation=self.heading)
-        moves = np.array([self.world.obstacles[o].velocity != (0.0, 0.0)
-                          for o in pieces.owner.tolist()], dtype=bool)
-        fixed = dataclasses.replace(pieces, polys=pieces.polys[~moves], owner=pieces.owner[~moves])
-        static = CObstacles.static(fixed, st.closing, st.arc_segments)
-        moving = [(np.asarray(self.world.obstacles[o].velocity, dtype=float),
-                   CObstacles.hull(pieces.of(o), o, self.heading))
-                  for o in dict.fromkeys(pieces.owner[moves].tolist())]
-        ok = bitangent_matrix(static.nodes, static.cones, static.nodes, static.cones)
-        i, j = np.nonzero(np.triu(ok, 1))
-        edges = Edges.valid(static.nodes, i, j, static.blocked)
-        lines = shapely.linestrings(np.stack([static.nodes[edges.ij[:, 0]],
-                                              static.nodes[edges.ij[:, 1]]], axis=1)) \
-            if len(edges.w) else np.empty(0, dtype=object)
-        tree = shapely.STRtree(lines) if len(lines) else None
-        return _Static(fp, static, moving, edges, tree, 1e3 * (time.perf_counter() - t0))
-
-    def _scene(self, sv: _Static, t: float) -> _Scene:
-        """The static C-obstacles and graph with the moving obstacles at time ``t``."""
-        moving = [c.translated(v * t) if t != 0.0 else c for v, c in sv.moving]
-        parts = list(sv.static.parts)
-        owners = list(sv.static.owners)
-        nodes = [sv.static.nodes]
-        cones = [sv.static.cones]
-        hulls: list[Any] = []
-        for m in moving:
-            parts += list(m.parts)
-            owners += m.owners
-            nodes.append(m.nodes)
-            cones.append(m.cones)
-            hulls += list(m.pieces)
-        P = np.concatenate(nodes)
-        C = np.concatenate(cones)
-        mtree = shapely.STRtree(hulls) if hulls else None
-        ptree = shapely.STRtree(parts) if parts else None
-        scene = _Scene(parts, owners, P, C, sv.edges, Edges.empty(), sv.static, mtree, ptree, t)
-        if mtree is not None:
-            keep = np.ones(len(sv.edges.w), dtype=bool)
-            if sv.edge_tree is not None:
-                keep[sv.edge_tree.query(hulls, predicate="intersects")[1]] = False
-            vs = len(sv.static.nodes)
-            ok = bitangent_matrix(P[vs:], C[vs:], P, C)
-            ok &= np.arange(len(P))[None, :] < np.arange(vs, len(P))[:, None]
-            ii, jj = np.nonzero(ok)
-            scene.edges = sv.edges.subset(keep)
-            scene.extra = Edges.between(P, ii + vs, jj)
-        return scene
 
     # ------------------------------------------------------------------ plan
     def plan(self, q: ArrayLike, t: float = 0.0) -> GuidancePlan:
@@ -396,7 +253,7 @@ class Guidance:
         while (self._leg < len(self.targets) - 1
                and np.hypot(*(self.targets[self._leg] - p)) < self.settings.waypoint_tolerance):
             self._leg += 1
-        rel_now = float(_wrap(self._current_heading(qq) - self.heading))
+        rel_now = float(wrap(self._current_heading(qq) - self.heading))
         base = self._base_range()
         rng = self._range if self._range is not None else base
         tried: list[tuple[float, float]] = []
@@ -404,18 +261,19 @@ class Guidance:
         need: dict[tuple[int, ...], tuple[float, float]] = {}
         target: FloatArray | None = None
         reason = ""
-        first_scene: _Scene | None = None
-        first_frame: _Frame | None = None
+        first_scene: Scene | None = None
+        first_frame: Frame | None = None
         while True:
             tried.append(rng)
             sv = self._statics.get(rng)
             if sv is None:
                 if len(self._statics) >= MAX_CACHED:
                     self._statics.pop(next(iter(self._statics)))
-                sv = self._statics[rng] = self._build(qq, rng)
+                sv = self._statics[rng] = StaticPart.build(
+                    self.team, self.world, qq, self.heading, rng, self._clearance, self.settings)
                 timings["build"] += sv.ms
             t1 = time.perf_counter()
-            scene = self._scene(sv, t)
+            scene = sv.at(t)
             t2 = time.perf_counter()
             timings["scene"] += 1e3 * (t2 - t1)
             routes, tgt, why, frame = self._search(scene, p, budget)
@@ -424,7 +282,7 @@ class Guidance:
                 first_scene, first_frame, target, reason = scene, frame, tgt, why
             missing: list[tuple[float, float]] = []
             for r in routes:
-                rel = _wrap(np.arctan2(*np.diff(r.points, axis=0).T[::-1]) - self.heading)
+                rel = wrap(np.arctan2(*np.diff(r.points, axis=0).T[::-1]) - self.heading)
                 lo = min(rel_now, float(rel.min()))
                 hi = max(rel_now, float(rel.max()))
                 # classified in the first (narrowest) range's frame, so classes and labels
@@ -460,7 +318,7 @@ class Guidance:
             reason = ("every route turns further than the heading ranges searched "
                       f"({', '.join(f'[{a:.1f}, {b:.1f}]' for a, b in tried)} rad)")
         t3 = time.perf_counter()
-        line, line_note = self._line(qq, p, t, left, first_scene)
+        line, line_note = self._line_route(qq, p, t, left, first_scene)
         timings["line"] = 1e3 * (time.perf_counter() - t3)
         if line is not None:
             routes = [r for r in routes if not (r.kind == "direct" and float(
@@ -495,45 +353,24 @@ class Guidance:
         return float(math.atan2(np.sin(phi).mean(), np.cos(phi).mean()))
 
     # ------------------------------------------------------------------ search
-    def _search(self, scene: _Scene, p: FloatArray, budget: float
-                ) -> tuple[list[Route], FloatArray | None, str, _Frame]:
+    def _search(self, scene: Scene, p: FloatArray, budget: float
+                ) -> tuple[list[Route], FloatArray | None, str, Frame]:
         """Routes from ``p`` to the current target(s) in the scene, within ``budget`` [m]."""
-        start, depth = self._escape(scene, p)
+        start, depth = scene.escape(p)
         legs = self._leg_targets(scene, start, budget)
         if legs is None:
             return [], None, ("the target lies inside the C-obstacles and no free point of the "
-                              "commanded line near it is reachable"), self._frame(scene, [])
+                              "commanded line near it is reachable"), scene.frame(p, p, 0)
         target = legs[0]
-        pts = np.vstack([scene.nodes, start, target])
-        graph, checked = self._graph(scene, pts, start, target)
+        graph, pts, checked = scene.graph(start, target)
         edges = graph.edges
-        # blocking components: crossed by the straight segment, nearest first
-        blockers: list[tuple[float, int, FloatArray]] = []
-        if np.hypot(*(target - start)) > 0 and scene.parts_tree is not None:
-            seg = shapely.LineString([start, target])
-            for k in scene.parts_tree.query(seg, predicate="intersects").tolist():
-                piece = shapely.intersection(seg, scene.parts[k])
-                bits = [g for g in shapely.get_parts(piece) if g.length > 0]
-                if not bits:
-                    continue
-                g = max(bits, key=lambda g: g.length)
-                mid = np.asarray(g.interpolate(0.5, normalized=True).coords[0])
-                blockers.append((float(seg.project(shapely.Point(mid))), k, mid))
-            blockers.sort(key=lambda b: b[0])
-            blockers = blockers[: self.settings.max_blockers]
-        d = target - start
-        d = d / max(float(np.hypot(*d)), 1e-300)
-        left_normal = np.array([-d[1], d[0]])
-        ea, eb = pts[edges.ij[:, 0]], pts[edges.ij[:, 1]]
-        masks: list[NDArray[np.bool_]] = [np.ones(len(edges.w), dtype=bool)]
-        for _, _, mid in blockers:
-            masks.append(~crosses_ray(ea, eb, mid, -left_normal))  # left of it
-            masks.append(~crosses_ray(ea, eb, mid, left_normal))  # right of it
+        frame = scene.frame(start, target, self.settings.max_blockers)
+        masks = barrier_masks(pts[edges.ij[:, 0]], pts[edges.ij[:, 1]], frame, start, target)
         paths: list[list[int]] = []
         reach = math.inf
         bad = np.zeros(len(edges.w), dtype=bool)
         for m in masks:
-            length, path = self._path(graph, pts, scene, m, checked, bad)
+            length, path = scene.path(graph, pts, m, checked, bad)
             reach = min(reach, length)
             if path and length <= budget + 1e-9 and path not in paths:
                 paths.append(path)
@@ -541,8 +378,7 @@ class Guidance:
         if len(legs) > 1:
             tail = self._tail(scene, legs)
             if tail is None:
-                return [], target, "a later waypoint cannot be reached", self._frame(scene, [])
-        frame = self._frame(scene, blockers)
+                return [], target, "a later waypoint cannot be reached", frame
         routes: dict[tuple[int, ...], Route] = {}
         for path in paths:
             poly = pts[path]
@@ -553,10 +389,11 @@ class Guidance:
             sig, label, kind = frame.classify(poly)
             if sig in routes:
                 continue
-            route = Route(label, kind, poly, sig, open_end=not self.targets, direction=d)
+            route = Route(label, kind, poly, sig, open_end=not self.targets,
+                          direction=target - start)
             if route.length > budget + 1e-9:
                 continue
-            route.min_gap = -depth if depth > 0 else self._gap(scene, route)
+            route.min_gap = -depth if depth > 0 else scene.gap(route.points)
             routes[sig] = route
         out = sorted(routes.values(), key=lambda r: r.length)[: self.settings.max_routes]
         why = "" if out else (
@@ -566,94 +403,7 @@ class Guidance:
             if math.isfinite(reach) else "no free route to the target")
         return out, target, why, frame
 
-    def _graph(self, scene: _Scene, pts: FloatArray, a: FloatArray, b: FloatArray
-               ) -> tuple[Graph, NDArray[np.bool_]]:
-        """The scene's graph plus the free edges from the free points ``a`` (index V) and ``b``
-        (V + 1) to the corners that could be tangent points, and which edges are checked (the
-        candidates to the moving obstacles' corners are not)."""
-        n = len(scene.nodes)
-        ii, jj = [], []
-        for k, x in ((n, a), (n + 1, b)):
-            if n:
-                dx = x[0] - scene.nodes[:, 0]
-                dy = x[1] - scene.nodes[:, 1]
-                ok = supports(scene.cones, dx, dy) & ((dx != 0.0) | (dy != 0.0))
-                idx = np.flatnonzero(ok)
-                ii.append(np.full(len(idx), k))
-                jj.append(idx)
-        ii.append(np.array([n]))
-        jj.append(np.array([n + 1]))
-        conn = Edges.valid(pts, np.concatenate(ii).astype(np.int64),
-                           np.concatenate(jj).astype(np.int64), scene.blocked)
-        edges = Edges.concat([scene.edges, conn, scene.extra])
-        checked = np.zeros(len(edges.w), dtype=bool)
-        checked[: len(scene.edges.w) + len(conn.w)] = True
-        return Graph(n + 2, edges), checked
-
-    @staticmethod
-    def _path(graph: Graph, pts: FloatArray, scene: _Scene, keep: NDArray[np.bool_],
-              checked: NDArray[np.bool_], bad: NDArray[np.bool_]) -> tuple[float, list[int]]:
-        """Shortest path from node V to V + 1 over the edges ``keep`` that are free (lazy
-        collision checking: the unchecked edges of each candidate path are tested, the blocked
-        ones dropped and the search repeated; ``checked`` and ``bad`` are updated in place)."""
-        n = graph.n - 2
-        while True:
-            length, path = graph.shortest(n, n + 1, keep & ~bad)
-            if not path:
-                return length, path
-            ids = graph.path_edges(path)
-            todo = ids[~checked[ids]]
-            if not len(todo):
-                return length, path
-            ij = graph.edges.ij[todo]
-            hit = scene.blocked(shapely.linestrings(np.stack([pts[ij[:, 0]], pts[ij[:, 1]]],
-                                                             axis=1)))
-            checked[todo] = True
-            bad[todo[hit]] = True
-            if not hit.any():
-                return length, path
-
-    def _escape(self, scene: _Scene, p: FloatArray) -> tuple[FloatArray, float]:
-        """``p`` itself if free, else the nearest point just outside the C-obstacles around it,
-        and the depth [m] (0 if free)."""
-        inside = set(scene.inside(p))
-        if not inside:
-            return p, 0.0
-        pt = shapely.Point(p)
-        out, depth = p, 0.0
-        for _ in range(8):
-            merged = shapely.union_all([scene.parts[k] for k in inside])
-            near = np.asarray(shapely.shortest_line(merged.boundary, pt).coords[0])
-            depth = float(np.hypot(*(near - p)))
-            out = near + (near - p) / max(depth, 1e-300) * ESCAPE
-            more = set(scene.inside(out)) - inside
-            if not more:
-                return out, depth
-            inside |= more
-        return out, depth
-
-    def _free_on(self, scene: _Scene, a: FloatArray, b: FloatArray) -> FloatArray | None:
-        """The free point of segment a -> b nearest to ``a`` (``a`` itself if free), None if
-        the whole segment is inside C-obstacles."""
-        if not scene.inside(a):
-            return a
-        seg = shapely.LineString([a, b])
-        hits = scene.parts_tree.query(seg, predicate="intersects")
-        free = shapely.difference(seg, shapely.union_all([scene.parts[k] for k in hits]))
-        best: FloatArray | None = None
-        for g in shapely.get_parts(free):
-            if g.length <= 0.0:
-                continue
-            for c in (g.coords[0], g.coords[-1]):
-                c = np.asarray(c)
-                if best is None or np.hypot(*(c - a)) < np.hypot(*(best - a)):
-                    best = c
-        if best is None:
-            return None
-        step = (b - a) / max(float(np.hypot(*(b - a))), 1e-300) * ESCAPE
-        return best + step if np.hypot(*(best - b)) > ESCAPE else best
-
-    def _leg_targets(self, scene: _Scene, start: FloatArray, budget: float
+    def _leg_targets(self, scene: Scene, start: FloatArray, budget: float
                      ) -> list[FloatArray] | None:
         """The free target points from the current leg on (None: no free target)."""
         if not self.targets:
@@ -661,58 +411,37 @@ class Guidance:
             end = self.origin + self.velocity * self.duration
             d = self.velocity / self.speed
             far = end + d * (4.0 * self.speed * self.duration + 100.0)
-            beyond = self._free_on(scene, end, far)
+            beyond = scene.free_on(end, far)
             if beyond is not None and np.hypot(*(beyond - start)) <= budget:
                 return [beyond]
-            before = self._free_on(scene, end, self.origin)
+            before = scene.free_on(end, self.origin)
             return None if before is None else [before]
         out: list[FloatArray] = []
         prev = start
         for tgt in self.targets[self._leg:]:
-            free = self._free_on(scene, tgt, prev)
+            free = scene.free_on(tgt, prev)
             if free is None:
                 return None
             out.append(free)
             prev = free
         return out
 
-    def _tail(self, scene: _Scene, legs: list[FloatArray]) -> FloatArray | None:
+    def _tail(self, scene: Scene, legs: list[FloatArray]) -> FloatArray | None:
         """Shortest polyline through the later legs (from legs[0] on), None if some leg is
         closed."""
         pts_out = [legs[0][None, :]]
         for a, b in zip(legs[:-1], legs[1:]):
-            pts = np.vstack([scene.nodes, a, b])
-            graph, checked = self._graph(scene, pts, a, b)
+            graph, pts, checked = scene.graph(a, b)
             keep = np.ones(len(graph.edges.w), dtype=bool)
-            _, path = self._path(graph, pts, scene, keep, checked, ~keep)
+            _, path = scene.path(graph, pts, keep, checked, ~keep)
             if not path:
                 return None
             pts_out.append(pts[path][1:])
         return np.vstack(pts_out)
 
-    @staticmethod
-    def _frame(scene: _Scene, blockers: Sequence[tuple[float, int, FloatArray]]) -> _Frame:
-        """The classification frame of a scene with these blockers (nearest first)."""
-        refs = np.array([np.asarray(shapely.get_coordinates(
-            shapely.point_on_surface(g)))[0] for g in scene.parts]).reshape(-1, 2)
-        blocking = np.zeros(len(scene.parts), dtype=bool)
-        for _, k, mid in blockers:
-            refs[k] = mid
-            blocking[k] = True
-        return _Frame(refs, blocking, [k for _, k, _ in blockers], list(scene.owners))
-
-    @staticmethod
-    def _gap(scene: _Scene, route: Route) -> float:
-        """Smallest distance [m] of the route's polyline to the scene's C-obstacles."""
-        if not scene.parts:
-            return math.inf
-        line = shapely.LineString(route.points)
-        return float(shapely.distance(line, np.asarray(scene.parts, dtype=object)).min())
-
-    # ------------------------------------------------------------------ the line candidate
-    def _line(self, q: FloatArray, p: FloatArray, t: float, left: float, scene: _Scene
-              ) -> tuple[Route | None, str]:
-        """The 'line' candidate and a note on why there is none."""
+    def _line_route(self, q: FloatArray, p: FloatArray, t: float, left: float, scene: Scene
+                    ) -> tuple[Route | None, str]:
+        """The 'line' candidate (:mod:`.line`) and a note on why there is none."""
         if not self.settings.line_candidate:
             return None, "line_candidate is off"
         if len(self.targets) > 1:
@@ -723,62 +452,11 @@ class Guidance:
             dist = float(np.hypot(*d))
             if dist <= 1e-9:
                 return None, "at the goal"
-            v = d / dist * self.speed
-            end = self.targets[0]
-        else:
-            v = self.velocity
-            end = self.origin + self.velocity * self.duration
-        if left <= 0.0:
-            return None, "no time left"
-        line = Route("line", "line", np.vstack([self.origin, end]), (), open_end=not self.targets,
-                     direction=v / self.speed)
-        off = float(line.distance(p))
-        if off > self.settings.line_tolerance:
-            return None, f"the object centre is {off:.2f} m off the commanded line"
-        along = float(line.project(p))
-        sweep = left if not self.targets else min(left, max(line.length - along, 0.0) / self.speed)
-        report = self._feasibility(q, v, t, sweep)
-        if not report.feasible:
-            return None, report.reason
-        line.reconfiguration = report
-        line.headings = (self.heading, self.heading)
-        line.c_obstacles = scene.parts
-        line.cost = max(line.length - along, 0.0) + off
-        line.min_gap = self._gap(scene, line)
-        return line, ""
-
-    def _feasibility(self, q: FloatArray, v: FloatArray, t: float, sweep: float
-                     ) -> FeasibilityReport:
-        """The analytic test from (q, t), cached (it costs tens to hundreds of ms).
-
-        While the arm postures are those of the test (no reconfiguration started), only Tc is
-        refreshed (``World.time_to_contact``, cheap): same posture on the same line, same plan
-        and T_bar, so the verdict turns infeasible when starting now would be too late. With
-        moving obstacles the whole test is re-run every ``feasibility_period``. Once the postures
-        changed (the reconfiguration is under way, or done), the report is kept as it was: its
-        plan is what the local planner is executing.
-        """
-        cached = self._feas
-        if cached is not None:
-            report, t_test, key = cached
-            moved = float(np.abs(posture_key(self.team, q) - key).max()) \
-                > self.settings.posture_tolerance
-            if moved:
-                return report
-            if not (self._moving and t - t_test >= self.settings.feasibility_period):
-                if not report.robots:
-                    return report
-                tc = self.world.time_to_contact(q, v, t0=t, horizon=max(sweep, 0.0))
-                ok = bool(report.T_bar <= tc)
-                rel = "<=" if ok else ">"
-                return dataclasses.replace(
-                    report, Tc=tc, feasible=ok,
-                    reason=f"T1bar + T2bar = {report.T_bar:.3f} s {rel} Tc = {tc:.3f} s "
-                    f"(Tc at t = {t:.2f} s)")
-        report = feasibility_test(self.team, q, self.world, v, self.feasibility_params,
-                                  duration=max(sweep, 1e-6), t0=t)
-        self._feas = (report, t, posture_key(self.team, q))
-        return report
+            return self._line.route(q, p, t, left, self.origin, self.targets[0],
+                                    d / dist * self.speed, False, self.heading, scene)
+        return self._line.route(q, p, t, left, self.origin,
+                                self.origin + self.velocity * self.duration, self.velocity, True,
+                                self.heading, scene)
 
 
 def _sort(routes: list[Route]) -> list[Route]:

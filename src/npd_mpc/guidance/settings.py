@@ -19,7 +19,7 @@ class GuidanceSettings(BaseModel):
 
     # --- footprint / C-obstacles ------------------------------------------------------------
     heading_spread: float = Field(
-        default=0.2,
+        default=0.6,
         ge=0.0,
         le=math.pi,
         description="Half-width of the first travel-heading range the formation's footprint "
