@@ -201,6 +201,46 @@ def test_low_obstacle_dilates_by_platforms_only():
     assert c_tall.area > 1.2 * c_low.area
 
 
+def test_clearance_need_matches_the_exact_prism_distance():
+    """Two rounded prisms whose footprints are ``need`` apart are exactly ``clearance`` apart in
+    3-D (npd_mpc.geometry.analytic.prism_distance); None only when heights keep them apart."""
+    from npd_mpc.geometry.analytic import prism_distance
+    from npd_mpc.guidance.cspace import clearance_need
+
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(200):
+        z0 = float(rng.uniform(0.0, 1.0))
+        z1 = z0 + float(rng.uniform(0.0, 0.5))
+        ball = float(rng.choice([0.0, rng.uniform(0.01, 0.1)]))
+        bottom = float(rng.uniform(0.0, 1.0))
+        top = bottom + float(rng.uniform(0.05, 1.0))
+        clearance = float(rng.uniform(0.01, 0.2))
+        need = clearance_need(z0, z1, ball, bottom, top, clearance)
+        # discs of radius 0.3 and 0.2 whose rims are `need` apart (or touching, if None)
+        gap = 0.0 if need is None else need
+        d = prism_distance([(0.0, 0.0)], 0.3, z0, z1, ball,
+                           [(0.5 + gap, 0.0)], 0.2, bottom, top, 0.0)[0]
+        if need is None:
+            assert d >= clearance - 1e-12  # heights alone keep them apart
+        else:
+            assert d == pytest.approx(clearance, abs=1e-9)
+            checked += 1
+    assert checked > 50
+
+
+def test_closing_merges_only_narrow_gaps():
+    from npd_mpc.guidance.cspace import CObstacles, Pieces
+
+    def parts(gap: float) -> int:
+        a = shapely.box(0.0, 0.0, 1.0, 1.0)
+        b = shapely.box(1.0 + gap, 0.0, 2.0 + gap, 1.0)
+        return len(CObstacles.static(Pieces(np.array([a, b], dtype=object),
+                                            np.array([0, 1])), 0.05, 4).parts)
+
+    assert parts(0.03) == 1 and parts(0.08) == 2
+
+
 # ------------------------------------------------------------------------------ line candidate
 def test_feasible_reconfiguration_gives_line_candidate():
     sc = load_scenario("thesis-reconfiguration")
