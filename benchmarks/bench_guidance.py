@@ -87,6 +87,7 @@ def main() -> None:
         world = sc.build_world(team)
         q0 = sc.q0_array()
         v = sc.command_velocity()
+        team.ee_positions(q0), team.arm_body(q0), world.min_clearance(q0)  # warm (compiled) kinematics
         bare = Guidance(team, world, GuidanceSettings(line_candidate=False), margin=MARGIN,
                         velocity=v, duration=sc.duration)
         t0, c0 = time.perf_counter(), time.thread_time()
