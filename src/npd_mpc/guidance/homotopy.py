@@ -26,7 +26,7 @@ from .route import RouteKind
 
 FloatArray = NDArray[np.float64]
 
-__all__ = ["Frame", "barrier_masks", "names", "wrap"]
+__all__ = ["Frame", "barrier_mask", "names", "wrap"]
 
 
 def wrap(a: Any) -> Any:
@@ -52,6 +52,12 @@ class Frame:
     blockers: list[int]
     owners: list[tuple[int, ...]]
 
+    def sides(self, poly: FloatArray) -> list[str]:
+        """The side ("left", "right", "around") of the polyline for every blocker."""
+        sig = self.classify(poly)[0]
+        return ["left" if sig[k] == -1 else "right" if sig[k] == 0 else "around"
+                for k in self.blockers]
+
     def classify(self, poly: FloatArray) -> tuple[tuple[int, ...], str, RouteKind]:
         """(signature, label, kind) of a polyline (M, 2): its winding class about every
         reference point (module docstring), a label naming its side of every blocker, and
@@ -76,16 +82,12 @@ class Frame:
         return sig, label, "detour"
 
 
-def barrier_masks(a: FloatArray, b: FloatArray, frame: Frame, start: FloatArray,
-                  target: FloatArray) -> list[NDArray[np.bool_]]:
-    """Edge masks (edges a -> b, (E, 2)): all edges, then per blocker the edges that do not
-    cross its right barrier (routes left of it) and those that do not cross its left one."""
+def barrier_mask(a: FloatArray, b: FloatArray, frame: Frame, start: FloatArray,
+                 target: FloatArray, blocker: int, side: str) -> NDArray[np.bool_]:
+    """(E,) The edges a -> b (E, 2) a route on ``side`` ("left" / "right") of component
+    ``blocker`` may use: those that do not cross the barrier ray from its reference point to the
+    other side (perpendicular to the straight segment start -> target)."""
     d = target - start
     d = d / max(float(np.hypot(*d)), 1e-300)
     left = np.array([-d[1], d[0]])
-    masks = [np.ones(len(a), dtype=bool)]
-    for k in frame.blockers:
-        mid = frame.refs[k]
-        masks.append(~crosses_ray(a, b, mid, -left))  # left of it
-        masks.append(~crosses_ray(a, b, mid, left))  # right of it
-    return masks
+    return ~crosses_ray(a, b, frame.refs[blocker], -left if side == "left" else left)

@@ -54,7 +54,7 @@ from ..errors import ConfigurationError
 from ..geometry import World
 from ..team import DOF_PER_ROBOT, Team
 from .footprint import posture_key
-from .homotopy import Frame, barrier_masks, wrap
+from .homotopy import Frame, barrier_mask, wrap
 from .line import LineCandidate
 from .route import Route
 from .scene import Scene, StaticPart
@@ -365,15 +365,24 @@ class Guidance:
         graph, pts, checked = scene.graph(start, target)
         edges = graph.edges
         frame = scene.frame(start, target, self.settings.max_blockers)
-        masks = barrier_masks(pts[edges.ij[:, 0]], pts[edges.ij[:, 1]], frame, start, target)
+        ea, eb = pts[edges.ij[:, 0]], pts[edges.ij[:, 1]]
         paths: list[list[int]] = []
         reach = math.inf
         bad = np.zeros(len(edges.w), dtype=bool)
-        for m in masks:
-            length, path = scene.path(graph, pts, m, checked, bad)
+        covered: set[tuple[int, str]] = set()  # (blocker, side) of the paths found so far
+        wanted = [(None, "")] + [(k, side) for k in frame.blockers for side in ("left", "right")]
+        for k, side in wanted:
+            if k is None:
+                keep = np.ones(len(edges.w), dtype=bool)
+            elif (k, side) in covered:
+                continue  # an earlier path is already the shortest on that side
+            else:
+                keep = barrier_mask(ea, eb, frame, start, target, k, side)
+            length, path = scene.path(graph, pts, keep, checked, bad)
             reach = min(reach, length)
             if path and length <= budget + 1e-9 and path not in paths:
                 paths.append(path)
+                covered |= set(zip(frame.blockers, frame.sides(pts[path])))
         tail: FloatArray | None = None
         if len(legs) > 1:
             tail = self._tail(scene, legs)
