@@ -169,8 +169,9 @@ def test_low_obstacle_dilates_by_platforms_only():
     around (centre - platform offset) over the heading range, and a tall one dilates more."""
     centre = np.array([7.0, 3.0])
     r_o = 0.3
-    low = plan_of(thesis_with([cylinder(*centre, r_o, h=0.1)]))
-    tall = plan_of(thesis_with([cylinder(*centre, r_o, h=2.0)]))
+    narrow = GuidanceSettings(heading_spread=0.1)  # a tight footprint: a sharp comparison
+    low = plan_of(thesis_with([cylinder(*centre, r_o, h=0.1)]), settings=narrow)
+    tall = plan_of(thesis_with([cylinder(*centre, r_o, h=2.0)]), settings=narrow)
     g, plan, team, world, q = low
     c_low = shapely.union_all(plan.c_obstacles)
     c_tall = shapely.union_all(tall[1].c_obstacles)
@@ -189,13 +190,13 @@ def test_low_obstacle_dilates_by_platforms_only():
     # every disc is inside (the C-obstacle is never smaller) ...
     assert expected.buffer(-1e-3).within(c_low)
     # ... and larger only by what the construction adds on purpose: the convex hull of each
-    # platform's arc over the range (its sagitta rho (1 - cos((hi - lo) / 2)), 32 mm here), the
+    # platform's arc over the range (its sagitta rho (1 - cos((hi - lo) / 2))), the
     # circumscribed arcs (1/cos(pi/16) - 1 of the 0.75 m radius, 15 mm) and the 5 mm heading
-    # tolerance; no link or object contribution (those would add decimetres)
+    # tolerance, 30 mm in all; no link or object contribution (those would add decimetres)
     rho = float(np.hypot(*team.arm_body(q).T).max())
     slack = (rho * (1.0 - math.cos(0.5 * (hi - lo)))
              + (r_o + r_p + clearance) * (1.0 / math.cos(math.pi / 16) - 1.0) + 0.006)
-    assert c_low.within(expected.buffer(slack))
+    assert slack < 0.035 and c_low.within(expected.buffer(slack))
     # the tall obstacle also blocks the links and the object: a strictly larger C-obstacle
     assert c_low.within(c_tall.buffer(1e-9))
     assert c_tall.area > 1.2 * c_low.area
