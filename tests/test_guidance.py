@@ -95,9 +95,9 @@ def test_big_cylinder_left_and_right(y):
     g, plan, team, world, q = plan_of(sc)
     assert plan.reachable
     detours = [r for r in plan.routes if r.kind == "detour"]
-    assert {r.label for r in detours} == {"left of obstacle 0", "right of obstacle 0"}
-    left = plan.route("left of obstacle 0")
-    right = plan.route("right of obstacle 0")
+    assert {r.label for r in detours} == {"left of obstacle 1", "right of obstacle 1"}
+    left = plan.route("left of obstacle 1")
+    right = plan.route("right of obstacle 1")
     # left passes above the cylinder (travel along +x), right below
     assert left.points[:, 1].max() > y + 1.0 and right.points[:, 1].min() < y - 1.0
     assert left.signature != right.signature
@@ -131,7 +131,7 @@ def test_symmetric_obstacle_equal_routes_in_fixed_order():
     sc = scenario_from_dict(data)
     plans = [plan_of(sc)[1] for _ in range(2)]
     for plan in plans:
-        assert [r.label for r in plan.routes] == ["left of obstacle 0", "right of obstacle 0"]
+        assert [r.label for r in plan.routes] == ["left of obstacle 1", "right of obstacle 1"]
         left, right = plan.routes
         assert abs(left.length - right.length) <= 1e-9
         mirrored = right.points * np.array([1.0, -1.0])
@@ -288,7 +288,7 @@ def test_arm_behind_platform():
     sc = scenario_from_dict(data)
     assert sc.build_team().arm_body(sc.q0_array())[0, 0] < 0.0
     _, plan, team, world, q = plan_of(sc)
-    assert {r.label for r in plan.routes} == {"left of obstacle 0", "right of obstacle 0"}
+    assert {r.label for r in plan.routes} == {"left of obstacle 1", "right of obstacle 1"}
     for r in plan.routes:
         assert physical_clearance(team, world, q, r, spacing=0.2) >= MARGIN
 

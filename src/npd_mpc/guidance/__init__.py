@@ -15,11 +15,16 @@ write but loses the thin passages a formation can just pass and costs more per r
 
 from __future__ import annotations
 
-from .draw import draw_guidance
-from .footprint import BodyFootprint, Footprint
-from .planner import Guidance, GuidancePlan
+import importlib
+from typing import TYPE_CHECKING, Any
+
 from .route import Route, RouteKind
 from .settings import GuidanceSettings
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .draw import draw_guidance
+    from .footprint import BodyFootprint, Footprint
+    from .planner import Guidance, GuidancePlan
 
 __all__ = [
     "BodyFootprint",
@@ -31,3 +36,14 @@ __all__ = [
     "RouteKind",
     "draw_guidance",
 ]
+
+# the planner needs the feasibility test (and through it the strategies and the scenario schema,
+# which holds the MPC settings that nest GuidanceSettings): imported on first use
+_LAZY = {"BodyFootprint": "footprint", "Footprint": "footprint", "Guidance": "planner",
+         "GuidancePlan": "planner", "draw_guidance": "draw"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -35,10 +35,11 @@ def wrap(a: Any) -> Any:
 
 
 def names(owners: tuple[int, ...]) -> str:
-    """``"obstacle 3"`` or ``"obstacles 3+5"`` (0-based indices of the world's obstacles)."""
+    """``"obstacle 3"`` or ``"obstacles 3+5"``: the world's obstacles numbered from 1, in file
+    order (``owners`` are 0-based indices), as everything a user reads numbers them."""
     if len(owners) == 1:
-        return f"obstacle {owners[0]}"
-    return "obstacles " + "+".join(str(o) for o in owners)
+        return f"obstacle {owners[0] + 1}"
+    return "obstacles " + "+".join(str(o + 1) for o in owners)
 
 
 @dataclass

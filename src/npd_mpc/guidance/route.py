@@ -29,7 +29,7 @@ class Route:
     ----------
     label:
         What it is, e.g. ``"line"``, ``"direct"``, ``"left of obstacle 3"``,
-        ``"left of obstacle 3, right of obstacles 4+5"`` (obstacle indices of the world, 0-based).
+        ``"left of obstacle 3, right of obstacles 4+5"`` (the world's obstacles numbered from 1, in file order).
     kind:
         ``"line"`` (the commanded straight line, internal reconfiguration where needed),
         ``"direct"`` (the straight segment to the target, C-free) or ``"detour"``.

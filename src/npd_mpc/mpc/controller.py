@@ -211,7 +211,7 @@ class MpcController(Controller):
 
         s = self.settings
         params = {"mu": s.mu, "margin": s.margin}
-        return Guidance(self.team, self.world, getattr(s, "guidance", None), margin=s.margin,
+        return Guidance(self.team, self.world, s.guidance, margin=s.margin,
                         velocity=self.velocity, duration=self.duration, goal=self.goal,
                         waypoints=self.waypoints, feasibility_params=params)
 

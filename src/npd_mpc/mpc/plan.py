@@ -170,7 +170,7 @@ def _candidates(scenario: Any, settings: MpcSettings, team: Any, world: Any,
     from ..guidance import Guidance
 
     waypoints = getattr(scenario.command, "waypoints", None)
-    guidance = Guidance(team, world, getattr(settings, 'guidance', None), margin=settings.margin, velocity=v,
+    guidance = Guidance(team, world, settings.guidance, margin=settings.margin, velocity=v,
                         duration=scenario.duration, goal=goal, waypoints=waypoints,
                         feasibility_params={"mu": settings.mu, "margin": settings.margin})
     routes = sorted(guidance.plan(q0, 0.0).routes, key=lambda r: (r.kind != "line", r.length))

@@ -11,6 +11,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from ..guidance.settings import GuidanceSettings
+
 __all__ = ["MpcSettings"]
 
 
@@ -148,6 +150,11 @@ class MpcSettings(BaseModel):
         default=1.0,
         gt=0.0,
         description="Time between the guidance layer's re-plans in closed loop [s].",
+    )
+    guidance: GuidanceSettings = Field(
+        default_factory=GuidanceSettings,
+        description="The guidance layer's options ([strategy.guidance] table: footprint, "
+        "dilation, route search; see npd_mpc.guidance.GuidanceSettings).",
     )
 
     # --- limits ------------------------------------------------------------------------------
