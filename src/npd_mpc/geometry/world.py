@@ -10,8 +10,10 @@ whole numpy test); the FCL manager (:mod:`.broadphase`) is still available with
 ``World(..., broadphase="fcl")`` and is used automatically above :attr:`World.FCL_MIN_OBSTACLES`
 obstacles, where its AABB tree wins (measured with benchmarks/bench_geometry.py).
 
-Narrow phase: the exact 2-D-plus-height computation of :mod:`.analytic`, NOT FCL's distance.
-Why (measured with python-fcl 0.7.0.11 on thousands of random poses; see tests/test_geometry.py):
+Narrow phase: for the primitive obstacles (cylinder, box, polygon) the exact 2-D-plus-height
+computation of :mod:`.analytic`, NOT FCL's distance; for mesh obstacles
+(:class:`~.mesh.MeshObstacle`, arbitrary triangles that no analytic routine covers) python-fcl's
+convex / BVH distance, guarded by exact lower bounds (see :mod:`.mesh`). Why not FCL everywhere (measured with python-fcl 0.7.0.11 on thousands of random poses; see tests/test_geometry.py):
 
 - Curved shapes (cylinder, capsule): distances off by ~1e-5..4e-4 m (GJK stops at an internal
   tolerance python-fcl does not expose), penetration depths by ~1e-6 m (EPA tolerance).
@@ -43,8 +45,8 @@ from ..errors import GeometryError
 from ..team import DOF_PER_ROBOT, Team
 from .analytic import contact_slack, prism_distance, swept_core
 from .bounds import PairBounds, bounds, circle_entry, first_contact
-from .broadphase import FclBroadPhase
 from .clearances import Clearances
+from .mesh import MeshObstacle
 from .shapes import (
     BoxObstacle,
     CylinderObstacle,
@@ -72,8 +74,8 @@ class World:
     geometry:
         Per-robot bodies and the grasped object (``len(geometry.robots) == team.n_robots``).
     obstacles:
-        :class:`CylinderObstacle`, :class:`BoxObstacle`, :class:`PolygonObstacle` (static or with a
-        constant velocity).
+        :class:`CylinderObstacle`, :class:`BoxObstacle`, :class:`PolygonObstacle`,
+        :class:`~.mesh.MeshObstacle` (static or with a constant velocity).
     platform_pairs:
         Also report platform-platform pairs (robots must not hit each other).
     broadphase:
@@ -94,7 +96,7 @@ class World:
         self,
         team: Team,
         geometry: TeamGeometry,
-        obstacles: Sequence[Obstacle] = (),
+        obstacles: Sequence[Obstacle | MeshObstacle] = (),
         platform_pairs: bool = True,
         broadphase: Literal["auto", "bounds", "fcl"] = "auto",
     ) -> None:
@@ -104,7 +106,7 @@ class World:
             )
         obs = tuple(obstacles)
         for k, o in enumerate(obs):
-            if not isinstance(o, (CylinderObstacle, BoxObstacle, PolygonObstacle)):
+            if not isinstance(o, (CylinderObstacle, BoxObstacle, PolygonObstacle, MeshObstacle)):
                 raise GeometryError(f"obstacle {k} is not an obstacle shape: {o!r}")
         if broadphase not in ("auto", "bounds", "fcl"):
             raise GeometryError(
@@ -162,11 +164,33 @@ class World:
             else None
             for kind, i in self.bodies
         ]
-        #: The FCL broad phase (body objects and inflated obstacle proxies).
-        self.broadphase = FclBroadPhase(geometry, list(zip(self._l1, self._l2)))
+        #: Per obstacle: a :class:`~.mesh.MeshObstacle`, measured by python-fcl (see :mod:`.mesh`).
+        self._is_mesh = [isinstance(o, MeshObstacle) for o in obs]
+        self._any_mesh = any(self._is_mesh)
         self._use_fcl = broadphase == "fcl" or (
             broadphase == "auto" and len(obs) >= self.FCL_MIN_OBSTACLES
         )
+
+    @functools.cached_property
+    def broadphase(self) -> Any:
+        """The FCL broad phase (body objects and inflated obstacle proxies), built on first use
+        (only with ``broadphase="fcl"`` or very large fields)."""
+        from .broadphase import FclBroadPhase
+
+        return FclBroadPhase(self.geometry, list(zip(self._l1, self._l2)))
+
+    def _pair_distance(self, sa: Prism, o: int, t: float, hint: bool = False,
+                       shift: tuple[float, float] = (0.0, 0.0)) -> tuple:
+        """(d, p_body, p_other, n) of body prism ``sa`` and obstacle ``o`` at time ``t`` (moved
+        by ``shift`` [m]): the analytic prism distance, or python-fcl's for a mesh."""
+        if self._is_mesh[o]:
+            mesh = self.obstacles[o]
+            assert isinstance(mesh, MeshObstacle)
+            return mesh.distance(sa, t, shift)
+        ob = self._obstacle_prism(o, t)
+        if shift != (0.0, 0.0):
+            ob = ([(x + shift[0], y + shift[1]) for x, y in ob[0]], *ob[1:])
+        return prism_distance(*sa, *ob, disjoint=hint)
 
     # ------------------------------------------------------------------ validation & kinematics
     def _check_q(self, q: ArrayLike) -> FloatArray:
@@ -279,7 +303,8 @@ class World:
         return self._body_shapes(self._kinematics(self._check_q(q)))
 
     def obstacle_prisms(self, t: float = 0.0) -> list[Prism]:
-        """The obstacles at time ``t`` [s] as rounded prisms (see :meth:`body_prisms`)."""
+        """The obstacles at time ``t`` [s] as rounded prisms (see :meth:`body_prisms`); a mesh
+        obstacle as its enclosing prism (footprint hull x height range), which contains it."""
         return list(self._obstacle_shapes(self._check_t(t)))
 
     # ------------------------------------------------------------------ gradients
@@ -398,7 +423,10 @@ class World:
                 sa = shapes.get(b)
                 if sa is None:
                     sa = shapes[b] = self._body_prism(b, kin)
-                d, pa, pb, n = prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)
+                if self._any_mesh and self._is_mesh[o]:
+                    d, pa, pb, n = self._pair_distance(sa, o, t)
+                else:
+                    d, pa, pb, n = prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)
                 if d < limit or limit == _INF:
                     kind, i = bodies[b]
                     rows.append((d, kind, i, o, False, pa, pb, n, b, -1))
@@ -507,9 +535,7 @@ class World:
         if lbc[k] < best:  # the most promising pair first: a tight bound for the others
             b, o = divmod(k, n_o)
             hint = self._refine(k, float(dist[k]), kin, oc)[1]
-            d = prism_distance(
-                *self._body_prism(b, kin), *self._obstacle_prism(o, t), disjoint=hint
-            )[0]
+            d = self._pair_distance(self._body_prism(b, kin), o, t, hint)[0]
             best = min(best, d)
         cand = (lbc < best).nonzero()[0]
         if cand.size > 1:
@@ -525,7 +551,10 @@ class World:
             sa = shapes.get(b)
             if sa is None:
                 sa = shapes[b] = self._body_prism(b, kin)
-            d = prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)[0]
+            if self._any_mesh and self._is_mesh[o]:
+                d = self._pair_distance(sa, o, t)[0]
+            else:
+                d = prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)[0]
             if d < best:
                 best = d
         return best
@@ -663,7 +692,7 @@ class World:
             for k, hint in zip(flat, apart):
                 b, o = divmod(k, n_o)
                 sa = self._body_prism(b, kin)
-                if prism_distance(*sa, *self._obstacle_prism(o, t), disjoint=hint)[0] < 0.0:
+                if self._pair_distance(sa, o, t, hint)[0] < 0.0:
                     return True
         if self.platform_pairs:
             for u, v, bu, bv in self._platform_pairs:
@@ -711,7 +740,10 @@ class World:
             nothing. Default: every pair exact.
 
         Exact where the body stays clear; if some pose penetrates, the value is negative (the
-        penetration of the swept set, at least as deep as any single pose's). Platform pairs are
+        penetration of the swept set, at least as deep as any single pose's). Mesh obstacles
+        (:class:`~.mesh.MeshObstacle`): a lower bound within :attr:`MESH_SWEPT_TOL` of the
+        smallest distance over the motion, and below a finite ``cutoff`` only a bound below it
+        (see :meth:`_mesh_swept`). Platform pairs are
         unaffected by a rigid translation and are not part of the result.
         """
         kin = self._kinematics(self._check_q(q))
@@ -760,6 +792,9 @@ class World:
                     if lb >= cutoff:
                         out[b, k] = lb
                         continue
+                if self._is_mesh[k]:
+                    out[b, k] = self._mesh_swept(k, shapes[b], segs, t0, cutoff)
+                    continue
                 body_cores = cores.get(b)
                 if body_cores is None:
                     body_cores = cores[b] = [swept_core(shapes[b][0], x0, y0, x1, y1)
@@ -817,6 +852,10 @@ class World:
         for s_in, b, k, delta, wx, wy in queue:
             if s_in >= best:
                 break
+            if self._is_mesh[k]:
+                best = min(best, self._mesh_contact(k, shapes[b], t0, wx, wy, s_in,
+                                                    min(best, horizon), tol))
+                continue
             core_a, ra = shapes[b][0], shapes[b][1]
             core_b, rb = obs[k][0], obs[k][1]
             s = first_contact(
@@ -824,6 +863,90 @@ class World:
             )
             best = min(best, s)
         return best if best <= horizon else math.inf
+
+    #: Mesh obstacles: swept clearances are resolved to this tolerance [m] (a lower bound within
+    #: it of the true minimum); time to contact takes at most this many advancement steps.
+    MESH_SWEPT_TOL = 1e-4
+    MESH_MAX_STEPS = 400
+
+    def _mesh_swept(self, k: int, prism: Prism, segs: list, t0: float, cutoff: float) -> float:
+        """Minimum distance [m] of body ``prism`` to mesh ``k`` while it translates along the
+        relative polyline ``segs``, as a lower bound within :attr:`MESH_SWEPT_TOL` of the true
+        value (or >= ``cutoff`` when the pair stays that far): the distance is 1-Lipschitz in
+        the translation, so an interval of length L with end values f0, f1 stays above
+        (f0 + f1 - L) / 2; the interval with the lowest bound is halved until the bound and the
+        best sample meet (for a penetrating pair, to 5 % of the depth). With a finite ``cutoff``
+        the search stops as soon as the pair is certainly below it (a bound below ``cutoff``)
+        or certainly above it (first by the enclosing prism's exact swept distance)."""
+        import heapq
+
+        from .mesh import fcl_body
+
+        mesh = self.obstacles[k]
+        assert isinstance(mesh, MeshObstacle)
+        if cutoff < _INF:  # the enclosing prism's swept distance (exact, analytic) is a bound
+            hull = self._obstacle_prism(k, t0)
+            _, r2, z0, z1, s3 = prism
+            lb0 = min(prism_distance(swept_core(prism[0], x0, y0, x1, y1), r2, z0, z1, s3,
+                                     *hull)[0] for (x0, y0), (x1, y1) in segs)
+            if lb0 >= cutoff:
+                return lb0
+        obj = fcl_body(prism)
+
+        def f(p: Sequence[float]) -> float:
+            return mesh.distance(prism, t0, (-p[0], -p[1]), obj)[0]
+
+        heap: list[tuple[float, tuple, tuple, float, float]] = []
+        best = _INF
+        values: dict[tuple[float, float], float] = {}
+        for p0, p1 in segs:
+            a, b = tuple(p0), tuple(p1)
+            fa = values.get(a)
+            if fa is None:
+                fa = values[a] = f(a)
+            fb = values.get(b)
+            if fb is None:
+                fb = values[b] = f(b)
+            best = min(best, fa, fb)
+            length = math.hypot(b[0] - a[0], b[1] - a[1])
+            heapq.heappush(heap, (0.5 * (fa + fb - length), a, b, fa, fb))
+        for _ in range(self.MESH_MAX_STEPS):
+            lb, a, b, fa, fb = heap[0]
+            if lb >= cutoff or best - lb <= self.MESH_SWEPT_TOL or best < cutoff:
+                break  # (below a finite cutoff the caller only asks "< cutoff?")
+            if best < 0.0 and best - lb <= max(self.MESH_SWEPT_TOL, 0.05 * -best):
+                break  # penetrating: the depth only to 5 %
+            heapq.heappop(heap)
+            m = (0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]))
+            fm = f(m)
+            best = min(best, fm)
+            half = 0.5 * math.hypot(b[0] - a[0], b[1] - a[1])
+            heapq.heappush(heap, (0.5 * (fa + fm - half), a, m, fa, fm))
+            heapq.heappush(heap, (0.5 * (fm + fb - half), m, b, fm, fb))
+        return min(best, heap[0][0])
+
+    def _mesh_contact(self, k: int, prism: Prism, t0: float, wx: float, wy: float, s: float,
+                      limit: float, tol: float) -> float:
+        """First time [s] >= ``s`` at which body ``prism`` moving with relative velocity (wx, wy)
+        [m/s] comes within ``tol`` [m] of mesh ``k`` (inf if not before ``limit``), by
+        conservative advancement: the distance d falls at most |w| per second, so s += d / |w|
+        never passes the contact."""
+        from .mesh import fcl_body
+
+        mesh = self.obstacles[k]
+        assert isinstance(mesh, MeshObstacle)
+        obj = fcl_body(prism)
+        speed = math.hypot(wx, wy)
+        for _ in range(self.MESH_MAX_STEPS):
+            d = mesh.distance(prism, t0, (-wx * s, -wy * s), obj)[0]
+            if d <= tol:
+                return s
+            if speed == 0.0:
+                return _INF
+            s += d / speed
+            if s > limit:
+                return _INF
+        return s  # still approaching after MESH_MAX_STEPS steps: a time no later than contact
 
 
 def _capsule_bound(a: tuple, b: tuple, x0: float, y0: float, x1: float, y1: float) -> float:

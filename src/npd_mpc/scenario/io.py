@@ -27,6 +27,7 @@ from .schema import (
     BoxSpec,
     CommandSpec,
     CylinderSpec,
+    MeshSpec,
     PolygonSpec,
     RobotSpec,
     Scenario,
@@ -116,7 +117,7 @@ def _loc(loc: tuple[Any, ...]) -> str:
             out += f"[{part}]"
         elif (parent == "strategy" and part in STRATEGY_KINDS) or (
             isinstance(parent, int) and out.startswith("obstacles") and out.count(".") == 0
-            and part in ("cylinder", "box", "polygon")
+            and part in ("cylinder", "box", "polygon", "mesh")
         ) or part.startswith("function-") or part in ("list[...]",):
             pass
         else:
@@ -143,7 +144,8 @@ def _model_at(loc: tuple[Any, ...], data: Any) -> Any:
     if head == "obstacles" and isinstance(loc[1], int) and isinstance(node, list):
         item = node[loc[1]] if loc[1] < len(node) else {}
         shape = item.get("shape") if isinstance(item, dict) else None
-        return {"cylinder": CylinderSpec, "box": BoxSpec, "polygon": PolygonSpec}.get(str(shape))
+        return {"cylinder": CylinderSpec, "box": BoxSpec, "polygon": PolygonSpec,
+                "mesh": MeshSpec}.get(str(shape))
     return None
 
 
@@ -157,7 +159,7 @@ def _describe(err: Any, data: Any) -> str:
         tag = err.get("ctx", {}).get("tag")
         field = "shape" if loc and loc[0] == "obstacles" else "kind"
         what = ", ".join(repr(k) for k in (STRATEGY_KINDS if field == "kind"
-                                          else ("cylinder", "box", "polygon")))
+                                          else ("cylinder", "box", "polygon", "mesh")))
         return f"{_loc(loc)}.{field}: unknown {'strategy kind' if field == 'kind' else 'obstacle shape'} {tag!r}; expected one of {what}"  # noqa: E501
     if typ == "union_tag_not_found":
         field = "shape" if loc and loc[0] == "obstacles" else "kind"
@@ -183,10 +185,13 @@ def _describe(err: Any, data: Any) -> str:
     return f"{path or '(top level)'}: {msg[0].lower() + msg[1:]}{got}"
 
 
-def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
-    """Validate ``data`` as a scenario; raise :class:`ScenarioError` (one line naming ``source``)."""
+def scenario_from_dict(data: dict[str, Any], source: str = "<dict>",
+                       base_dir: str | Path | None = None) -> Scenario:
+    """Validate ``data`` as a scenario; raise :class:`ScenarioError` (one line naming ``source``).
+    Relative mesh file paths are taken from ``base_dir`` (the scenario file's folder)."""
     try:
-        sc = Scenario.model_validate(data)
+        sc = Scenario.model_validate(
+            data, context=None if base_dir is None else {"base_dir": str(base_dir)})
     except ValidationError as e:
         errs = e.errors(include_url=False)
         more = f" (and {len(errs) - 1} more problem{'s' if len(errs) > 2 else ''})" \
@@ -216,12 +221,13 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
     """
     p = Path(path_or_name)
     if p.is_file():
-        source, text = str(p), None
+        source, text, base = str(p), None, p.parent
     else:
         name = str(path_or_name)
         builtin = _builtin_dir() / f"{name.removesuffix('.toml')}.toml"
         if "/" not in name and builtin.is_file():
             source, text = f"<built-in {name.removesuffix('.toml')}>", builtin.read_text()
+            base = Path(str(_builtin_dir()))
         else:
             raise ScenarioError(
                 f"{path_or_name}: no such scenario file or built-in scenario; built-ins: "
@@ -235,4 +241,4 @@ def load_scenario(path_or_name: str | Path) -> Scenario:
         raise ScenarioError(f"{source}: TOML syntax error: {e}") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ScenarioError(f"{source}: cannot read the file: {e}") from None
-    return scenario_from_dict(data, source)
+    return scenario_from_dict(data, source, base)

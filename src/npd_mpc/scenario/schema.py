@@ -10,10 +10,20 @@ tables ``[team]`` (:class:`TeamSpec`), ``[command]`` (:class:`CommandSpec`), ``[
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    TypeAdapter,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from ..mpc.settings import MpcSettings
 from ..team import FloatArray, Team
@@ -27,6 +37,7 @@ __all__ = [
     "BoxSpec",
     "CommandSpec",
     "CylinderSpec",
+    "MeshSpec",
     "ObstacleSpec",
     "OffsetSettings",
     "PolygonSpec",
@@ -174,7 +185,31 @@ class PolygonSpec(_ObstacleBase):
     vertices: Annotated[list[Vec2], Field(min_length=3)]
 
 
-ObstacleSpec = Annotated[CylinderSpec | BoxSpec | PolygonSpec, Field(discriminator="shape")]
+class MeshSpec(_Spec):
+    """A triangle mesh read from ``file`` (STL, OBJ, ...; a path relative to the scenario file's
+    folder; needs the ``mesh`` extra), scaled by ``scale``, turned by ``yaw`` [rad] about its xy
+    bounding-box centre, which goes to ``center`` [m]; its lowest point at ``bottom`` [m] and its
+    z-extent scaled to ``height`` [m] if given (default: the mesh's own)."""
+
+    shape: Literal["mesh"]
+    file: Annotated[str, Field(min_length=1)]
+    center: Vec2
+    yaw: Finite = 0.0
+    scale: Positive = 1.0
+    height: Positive | None = None  # [m] default: the mesh's own z-extent (times scale)
+    velocity: Vec2 = [0.0, 0.0]  # [m/s] constant drift
+    bottom: NonNegative = 0.0  # [m]
+
+    @field_validator("file")
+    @classmethod
+    def _relative_to_scenario(cls, v: str, info: ValidationInfo) -> str:
+        base = (info.context or {}).get("base_dir")
+        p = Path(v).expanduser()
+        return str(Path(base) / p) if base is not None and not p.is_absolute() else str(p)
+
+
+ObstacleSpec = Annotated[CylinderSpec | BoxSpec | PolygonSpec | MeshSpec,
+                         Field(discriminator="shape")]
 
 
 # ---------------------------------------------------------------------------------- strategies
@@ -305,10 +340,15 @@ class Scenario(_Spec):
 
     def build_obstacles(self, only: int | None = None) -> list:
         """The geometry layer's obstacle objects, in file order (just number ``only`` if given)."""
-        from ..geometry import BoxObstacle, CylinderObstacle, PolygonObstacle
+        from ..geometry import BoxObstacle, CylinderObstacle, MeshObstacle, PolygonObstacle
 
         out: list = []
         for o in self.obstacles if only is None else [self.obstacles[only]]:
+            if isinstance(o, MeshSpec):
+                out.append(MeshObstacle.from_file(o.file, center=_pair(o.center), yaw=o.yaw,
+                                                  scale=o.scale, height=o.height, bottom=o.bottom,
+                                                  velocity=_pair(o.velocity)))
+                continue
             common: dict[str, Any] = {"height": o.height, "velocity": _pair(o.velocity),
                                       "bottom": o.bottom}
             if isinstance(o, CylinderSpec):
