@@ -22,7 +22,11 @@ z = 0). It is split into connected parts, and each part is measured by python-fc
   A convex part that *is* its enclosing prism (a box, a faceted cylinder: any extruded convex
   polygon) skips FCL: bound 3 is then the exact distance.
 - a **non-convex** part as an ``fcl.BVHModel`` (a bounding-volume tree of triangles, GJK per
-  triangle): clear distances as FCL gives them (its GJK tolerance, ~1e-6 m on curved bodies).
+  triangle): clear distances as FCL gives them, lowered to the exact support gap to the nearest
+  triangle FCL reports, along its normal. GJK alone overestimates curved bodies' distances by up
+  to ~3e-5 m; with the gap, the tests find at most 3e-7 m above the exact value and up to 2e-4 m
+  below it (conservative). Exception: a body face exactly coplanar with a mesh face and touching
+  it vertically (gap 0) was seen 6e-5 m above.
   FCL's BVH distance cannot measure penetration (it returns -1 and arbitrary points when the
   body crosses the surface, and a positive distance to the surface when the body is wholly
   inside a closed mesh), so a body that crosses the surface, or whose centre lies inside a
@@ -50,7 +54,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from ..errors import ConfigurationError, GeometryError
-from .analytic import convex_hull, prism_distance
+from .analytic import convex_hull, prism_distance, swept_core
 from .shapes import _finite, _Obstacle, _positive, _vec2
 
 FloatArray = NDArray[np.float64]
@@ -262,8 +266,9 @@ def _on_body(body: Prism, p: FloatArray) -> float:
 
 
 def _fcl_pair(body: Prism, body_obj: Any, geometry: Any, ox: float, oy: float, swap: bool
-              ) -> tuple[float, FloatArray, FloatArray]:
-    """FCL's signed distance and witness points (on the body, on the mesh part)."""
+              ) -> tuple[float, FloatArray, FloatArray, int]:
+    """FCL's signed distance, witness points (on the body, on the mesh part) and the index of
+    the nearest triangle (BVH models; -1 otherwise)."""
     fcl = _fcl()
     part = fcl.CollisionObject(geometry, fcl.Transform(np.array([ox, oy, 0.0])))
     res = fcl.DistanceResult()
@@ -272,7 +277,7 @@ def _fcl_pair(body: Prism, body_obj: Any, geometry: Any, ox: float, oy: float, s
     p, q = (np.array(x, dtype=float) for x in res.nearest_points)
     if _on_body(body, q) < _on_body(body, p):  # python-fcl may return them in either order
         p, q = q, p
-    return d, p, q
+    return d, p, q, max(int(res.b1), int(res.b2))
 
 
 def _convex_distance(part: _Part, geometry: Any, body: Prism, body_obj: Any, ox: float,
@@ -283,7 +288,7 @@ def _convex_distance(part: _Part, geometry: Any, body: Prism, body_obj: Any, ox:
     best: PairDistance = (d, pa, pb, n)
     upper = math.inf
     for swap in (False, True):
-        dd, p, q = _fcl_pair(body, body_obj, geometry, ox, oy, swap)
+        dd, p, q, _ = _fcl_pair(body, body_obj, geometry, ox, oy, swap)
         u = p - q
         length = float(np.linalg.norm(u))
         if dd > 0.0:
@@ -426,16 +431,137 @@ class MeshObstacle(_Obstacle):
             body_obj = fcl_body(body)
         best: PairDistance | None = None
         for part in self.parts:
-            if part.extruded:  # exactly its enclosing prism: the analytic routine, exact
-                r = prism_distance(*body, *part.hull_prism(ox, oy))
-            elif part.convex:
-                r = _convex_distance(part, part.geometry, body, body_obj, ox, oy)[0]
-            else:
-                r = self._bvh_distance(part, body, body_obj, ox, oy)
+            r = self._part_distance(part, body, body_obj, ox, oy)
             if best is None or r[0] < best[0]:
                 best = r
         assert best is not None
         return best
+
+    def _part_distance(self, part: _Part, body: Prism, body_obj: Any, ox: float, oy: float
+                       ) -> PairDistance:
+        if part.extruded:  # exactly its enclosing prism: the analytic routine, exact
+            return prism_distance(*body, *part.hull_prism(ox, oy))
+        if part.convex:
+            return _convex_distance(part, part.geometry, body, body_obj, ox, oy)[0]
+        return self._bvh_distance(part, body, body_obj, ox, oy)
+
+    def swept_distance(self, body: Prism, segments: Sequence[tuple[Sequence[float],
+                       Sequence[float]]], t: float = 0.0, cutoff: float = math.inf,
+                       tol: float = 1e-6, max_steps: int = 400) -> float:
+        """Smallest signed distance [m] of the body to the mesh (at time ``t``) while the body
+        translates along the polyline ``segments`` ((x0, y0) -> (x1, y1) offsets [m], relative
+        to the mesh); never above the true value. Per part:
+
+        - extruded convex parts: the exact analytic swept distance (the swept body is again a
+          rounded prism);
+        - convex parts: the distance is convex along a straight translation, so a
+          golden-section search finds the closest offset to ``tol`` [m], and the support gap of
+          the swept body (body + segment) along FCL's normal there bounds the minimum from below
+          (tight at the optimum);
+        - non-convex parts: branch and bound over sub-segments, each bounded below by the
+          larger of the Lipschitz bound (f0 + f1 - L) / 2 and the exact swept distance to the
+          part's enclosing prism, halving the lowest until it is within 1e-4 m of the best
+          sample (at most ``max_steps`` evaluations, then the bound as it stands).
+
+        With a finite ``cutoff`` a pair certainly at least that far apart returns a bound >=
+        ``cutoff`` without the search, and a search stops once the pair is certainly closer."""
+        dx, dy = self._offset(t)
+        core, r2, z0, z1, s3 = body
+        segs = [((float(a[0]), float(a[1])), (float(b[0]), float(b[1]))) for a, b in segments]
+        body_obj = fcl_body(body)
+        best = math.inf
+        for part in self.parts:
+            hull = part.hull_prism(dx, dy)
+            swept_hull = [prism_distance(swept_core(core, a[0], a[1], b[0], b[1]), r2, z0, z1, s3,
+                                         *hull)[0] for a, b in segs]
+            if part.extruded or min(swept_hull) >= cutoff:
+                best = min(best, min(swept_hull))
+                continue
+
+            def f(p: tuple[float, float], part: _Part = part) -> PairDistance:
+                return self._part_distance(part, body, body_obj, dx - p[0], dy - p[1])
+
+            if part.convex:
+                for (a, b), lb_hull in zip(segs, swept_hull):
+                    best = min(best, self._convex_swept(part, body, a, b, f, lb_hull, dx, dy,
+                                                        tol, cutoff))
+            else:
+                best = min(best, self._bvh_swept(part, body, segs, f, swept_hull, dx, dy,
+                                                 cutoff, max_steps))
+        return best
+
+    @staticmethod
+    def _convex_swept(part: _Part, body: Prism, a: tuple[float, float], b: tuple[float, float],
+                      f: Any, lb_hull: float, dx: float, dy: float, tol: float, cutoff: float
+                      ) -> float:
+        ex, ey = b[0] - a[0], b[1] - a[1]
+        length = math.hypot(ex, ey)
+
+        def at(u: float) -> PairDistance:
+            return f((a[0] + u * ex, a[1] + u * ey))
+
+        lo, hi = 0.0, 1.0
+        phi = 0.5 * (math.sqrt(5.0) - 1.0)
+        u1, u2 = hi - phi * (hi - lo), lo + phi * (hi - lo)
+        r1, r2 = at(u1), at(u2)
+        while (hi - lo) * length > tol and min(r1[0], r2[0]) >= min(cutoff, math.inf):
+            if r1[0] <= r2[0]:
+                hi, u2, r2 = u2, u1, r1
+                u1 = hi - phi * (hi - lo)
+                r1 = at(u1)
+            else:
+                lo, u1, r1 = u1, u2, r2
+                u2 = lo + phi * (hi - lo)
+                r2 = at(u2)
+        ends = [at(0.0), at(1.0)]
+        cands = [r1, r2, *ends]
+        d_best = min(c[0] for c in cands)
+        if d_best < cutoff < math.inf:
+            return min(d_best, lb_hull)  # certainly below the cutoff
+        # a lower bound of the minimum over the whole segment: the swept body's support gap
+        bound = lb_hull
+        for c in cands:
+            n = c[3]
+            h_body = _support(body, (-n[0], -n[1], -n[2])) + max(
+                -(n[0] * a[0] + n[1] * a[1]), -(n[0] * b[0] + n[1] * b[1]))
+            h_part = float((part.vertices @ np.asarray(n)).max()) + n[0] * dx + n[1] * dy
+            bound = max(bound, -h_body - h_part)
+        return min(bound, d_best)
+
+    @staticmethod
+    def _bvh_swept(part: _Part, body: Prism, segs: list, f: Any, swept_hull: list[float],
+                   dx: float, dy: float, cutoff: float, max_steps: int) -> float:
+        import heapq
+
+        core, r2, z0, z1, s3 = body
+        hull = part.hull_prism(dx, dy)
+
+        def hull_bound(a: tuple, b: tuple) -> float:
+            return prism_distance(swept_core(core, a[0], a[1], b[0], b[1]), r2, z0, z1, s3,
+                                  *hull)[0]
+
+        heap: list[tuple[float, tuple, tuple, float, float]] = []
+        best = math.inf
+        for (a, b), lbh in zip(segs, swept_hull):
+            fa, fb = f(a)[0], f(b)[0]
+            best = min(best, fa, fb)
+            lb = max(0.5 * (fa + fb - math.hypot(b[0] - a[0], b[1] - a[1])), lbh)
+            heapq.heappush(heap, (lb, a, b, fa, fb))
+        for _ in range(max_steps):
+            lb, a, b, fa, fb = heap[0]
+            if lb >= cutoff or best - lb <= 1e-4 or best < cutoff < math.inf:
+                break
+            if best < 0.0 and best - lb <= 0.05 * -best:
+                break  # penetrating: the depth to 5 %
+            heapq.heappop(heap)
+            m = (0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]))
+            fm = f(m)[0]
+            best = min(best, fm)
+            half = 0.5 * math.hypot(b[0] - a[0], b[1] - a[1])
+            for p0, p1, f0, f1 in ((a, m, fa, fm), (m, b, fm, fb)):
+                lbi = max(0.5 * (f0 + f1 - half), hull_bound(p0, p1))
+                heapq.heappush(heap, (lbi, p0, p1, f0, f1))
+        return min(best, heap[0][0])
 
     def bracket(self, body: Prism, t: float = 0.0) -> tuple[float, float]:
         """(lower, upper) bounds of a clear body's distance to a convex mesh [m]: the value
@@ -450,7 +576,7 @@ class MeshObstacle(_Obstacle):
     @staticmethod
     def _bvh_distance(part: _Part, body: Prism, body_obj: Any, ox: float, oy: float
                       ) -> PairDistance:
-        d, p, q = _fcl_pair(body, body_obj, part.geometry, ox, oy, False)
+        d, p, q, tri = _fcl_pair(body, body_obj, part.geometry, ox, oy, False)
         inside = False
         if d > 0.0 and part.triangles is not None:
             core, _, z0, z1, _ = body
@@ -460,8 +586,14 @@ class MeshObstacle(_Obstacle):
         if d > 0.0 and not inside:
             u = p - q
             length = float(np.linalg.norm(u))
-            n = tuple((u / length).tolist()) if length > 1e-12 else (0.0, 0.0, 1.0)
-            return d, tuple(p.tolist()), tuple(q.tolist()), n
+            if length <= 1e-12:
+                return d, tuple(p.tolist()), tuple(q.tolist()), (0.0, 0.0, 1.0)
+            n = u / length
+            if 0 <= tri < part.faces.shape[0]:  # the support gap to FCL's nearest triangle
+                corners = part.vertices[part.faces[tri]] + np.array([ox, oy, 0.0])
+                g = -_support(body, (-n[0], -n[1], -n[2])) - float((corners @ n).max())
+                d = min(d, max(g, 0.0))
+            return d, tuple(p.tolist()), tuple(q.tolist()), tuple(n.tolist())
         # crossing the surface or inside: the convex hull's signed distance, capped at 0
         r = _convex_distance(part, part.hull_geometry, body, body_obj, ox, oy)[0]
         return (min(r[0], 0.0), r[1], r[2], r[3])

@@ -740,10 +740,10 @@ class World:
             nothing. Default: every pair exact.
 
         Exact where the body stays clear; if some pose penetrates, the value is negative (the
-        penetration of the swept set, at least as deep as any single pose's). Mesh obstacles
-        (:class:`~.mesh.MeshObstacle`): a lower bound within :attr:`MESH_SWEPT_TOL` of the
-        smallest distance over the motion, and below a finite ``cutoff`` only a bound below it
-        (see :meth:`_mesh_swept`). Platform pairs are
+        penetration of the swept set, at least as deep as any single pose's). Mesh obstacles:
+        a lower bound of the smallest distance over the motion, tight to ~1e-6 m for convex
+        parts (see :meth:`~.mesh.MeshObstacle.swept_distance`), and below a finite ``cutoff``
+        only a bound below it. Platform pairs are
         unaffected by a rigid translation and are not part of the result.
         """
         kin = self._kinematics(self._check_q(q))
@@ -864,66 +864,15 @@ class World:
             best = min(best, s)
         return best if best <= horizon else math.inf
 
-    #: Mesh obstacles: swept clearances are resolved to this tolerance [m] (a lower bound within
-    #: it of the true minimum); time to contact takes at most this many advancement steps.
-    MESH_SWEPT_TOL = 1e-4
+    #: Mesh obstacles: time to contact takes at most this many advancement steps.
     MESH_MAX_STEPS = 400
 
     def _mesh_swept(self, k: int, prism: Prism, segs: list, t0: float, cutoff: float) -> float:
-        """Minimum distance [m] of body ``prism`` to mesh ``k`` while it translates along the
-        relative polyline ``segs``, as a lower bound within :attr:`MESH_SWEPT_TOL` of the true
-        value (or >= ``cutoff`` when the pair stays that far): the distance is 1-Lipschitz in
-        the translation, so an interval of length L with end values f0, f1 stays above
-        (f0 + f1 - L) / 2; the interval with the lowest bound is halved until the bound and the
-        best sample meet (for a penetrating pair, to 5 % of the depth). With a finite ``cutoff``
-        the search stops as soon as the pair is certainly below it (a bound below ``cutoff``)
-        or certainly above it (first by the enclosing prism's exact swept distance)."""
-        import heapq
-
-        from .mesh import fcl_body
-
+        """:meth:`~.mesh.MeshObstacle.swept_distance` of body ``prism`` along the relative
+        polyline ``segs`` [m] to mesh ``k`` at ``t0`` [s]."""
         mesh = self.obstacles[k]
         assert isinstance(mesh, MeshObstacle)
-        if cutoff < _INF:  # the enclosing prism's swept distance (exact, analytic) is a bound
-            hull = self._obstacle_prism(k, t0)
-            _, r2, z0, z1, s3 = prism
-            lb0 = min(prism_distance(swept_core(prism[0], x0, y0, x1, y1), r2, z0, z1, s3,
-                                     *hull)[0] for (x0, y0), (x1, y1) in segs)
-            if lb0 >= cutoff:
-                return lb0
-        obj = fcl_body(prism)
-
-        def f(p: Sequence[float]) -> float:
-            return mesh.distance(prism, t0, (-p[0], -p[1]), obj)[0]
-
-        heap: list[tuple[float, tuple, tuple, float, float]] = []
-        best = _INF
-        values: dict[tuple[float, float], float] = {}
-        for p0, p1 in segs:
-            a, b = tuple(p0), tuple(p1)
-            fa = values.get(a)
-            if fa is None:
-                fa = values[a] = f(a)
-            fb = values.get(b)
-            if fb is None:
-                fb = values[b] = f(b)
-            best = min(best, fa, fb)
-            length = math.hypot(b[0] - a[0], b[1] - a[1])
-            heapq.heappush(heap, (0.5 * (fa + fb - length), a, b, fa, fb))
-        for _ in range(self.MESH_MAX_STEPS):
-            lb, a, b, fa, fb = heap[0]
-            if lb >= cutoff or best - lb <= self.MESH_SWEPT_TOL or best < cutoff:
-                break  # (below a finite cutoff the caller only asks "< cutoff?")
-            if best < 0.0 and best - lb <= max(self.MESH_SWEPT_TOL, 0.05 * -best):
-                break  # penetrating: the depth only to 5 %
-            heapq.heappop(heap)
-            m = (0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]))
-            fm = f(m)
-            best = min(best, fm)
-            half = 0.5 * math.hypot(b[0] - a[0], b[1] - a[1])
-            heapq.heappush(heap, (0.5 * (fa + fm - half), a, m, fa, fm))
-            heapq.heappush(heap, (0.5 * (fm + fb - half), m, b, fm, fb))
-        return min(best, heap[0][0])
+        return mesh.swept_distance(prism, segs, t0, cutoff)
 
     def _mesh_contact(self, k: int, prism: Prism, t0: float, wx: float, wy: float, s: float,
                       limit: float, tol: float) -> float:
