@@ -382,6 +382,13 @@ class BatchStore:
                 f"INSERT OR REPLACE INTO runs ({', '.join(names)}) VALUES "
                 f"({', '.join('?' * len(names))})", values)
 
+    def to_dataframe(self) -> Any:
+        """The runs as a pandas DataFrame, one row per (scenario, strategy), scenario parameters
+        as columns (see :func:`npd_mpc.report.load_runs`; needs the ``batch`` extra)."""
+        from .report import runs_frame
+
+        return runs_frame(self)
+
     def rows(self) -> list[dict[str, Any]]:
         """Every run row joined with its scenario's family parameters (``params`` decoded)."""
         cur = self.conn.execute(
@@ -567,6 +574,9 @@ def _dead_row(t: Task, reason: str = "the worker process died during this run (i
 def _run_dask(address: str, todo: list[Task], run_fn: RunFunction,
               record: Callable[[dict[str, Any]], None]) -> None:
     """Submit the runs to the Dask cluster at ``address``; results come back to this process."""
+    from .extras import require
+
+    require("distributed", "batch", "npd-mpc batch --scheduler")
     from distributed import Client, as_completed
 
     try:

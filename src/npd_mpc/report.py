@@ -1,13 +1,27 @@
 """The report of a batch: ``summary.md``, ``runs.csv`` (and ``runs.parquet``) and figures.
 
-Built from ``<dir>/batch.sqlite`` (see :mod:`npd_mpc.batch`). Definitions used throughout:
+Built from ``<dir>/batch.sqlite`` (see :mod:`npd_mpc.batch`); needs the ``batch`` extra (pandas,
+pyarrow). Definitions used throughout:
 
 - a run *succeeds* when its metrics say ``success`` (a run that raised or timed out does not);
+- every rate is shown with its 95 % Wilson score interval (``k/n [lo, hi]``): with few runs the
+  interval, not the rate, says what is known (1/1 is [0.21, 1]);
+- paired comparison: on every scenario both strategies ran, each MPC strategy against each
+  analytic one: both succeed / only the MPC / only the other / neither, with the exact McNemar
+  test (two-sided binomial test of the discordant pairs, ``scipy.stats.binomtest``);
 - completion time is the simulated ``final_time`` of successful runs [s];
 - MPC solve time per (strategy, family): the median over runs of each run's median solve time and
   the 95th percentile over runs of each run's p95 [ms];
 - the feasibility test is judged on the ``reconfiguration`` runs: the obstacle was *avoided* when
-  that run succeeded (ran to the end without contact or failure).
+  that run succeeded;
+- a batch extended with more scenarios or strategies (``npd-mpc batch --extend``) has *parts*
+  (the invocations with the same arguments); when the store records them, the per-strategy table
+  is also given per part, so that runs of different parts are not silently pooled.
+
+``runs.csv`` has one row per (scenario, strategy): the run columns of the store, the scenario
+family's parameters, and every metric of the run's metrics JSON (nested entries flattened with
+dots, e.g. ``solve_time_ms.median``, ``fallbacks.safe_stop``; lists as JSON text), among them
+``auto_choice``, ``safe_stop_reason`` and ``mpc_route.*`` where the runs report them.
 """
 
 from __future__ import annotations
@@ -16,17 +30,30 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from .batch import DB_NAME, BatchStore
 from .errors import ConfigurationError
+from .extras import require
+
+if TYPE_CHECKING:  # pragma: no cover
+    import pandas as pd
+    from matplotlib.axes import Axes
+else:
+    pd = require("pandas", "batch", "npd-mpc report")
 
 MPC_PREFIX = "mpc"
+#: The analytic (thesis) strategies the MPC is paired against.
+ANALYTIC = ("auto", "potential", "offset", "reconfiguration")
 FIGURES = ("success_rate.png", "metrics_boxplots.png", "solve_times.png",
            "success_vs_obstacle.png")
+#: z of the 95 % two-sided normal quantile (Wilson intervals).
+Z95 = 1.959963984540054
+#: Line styles and markers per strategy in the figures (distinct even where curves coincide).
+STYLES = (("-", "o"), ("--", "s"), ("-.", "^"), (":", "D"), ((0, (5, 1, 1, 1)), "v"),
+          ((0, (1, 1)), "P"), ((0, (3, 1, 1, 1, 1, 1)), "X"))
 
 
 @dataclass
@@ -39,28 +66,107 @@ class ReportFiles:
     figures: list[Path]
 
 
+# ------------------------------------------------------------------------------------ statistics
+def wilson(k: int, n: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval (lo, hi) of a proportion k/n (NaN, NaN for n = 0)."""
+    if n <= 0:
+        return (math.nan, math.nan)
+    p = k / n
+    den = 1.0 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def rate_text(k: int, n: int) -> str:
+    """``"k/n = 0.83 [0.61, 0.94]"`` (95 % Wilson), ``"-"`` for n = 0."""
+    if n <= 0:
+        return "-"
+    lo, hi = wilson(k, n)
+    return f"{k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]"
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value of the discordant pairs (1.0 without any)."""
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    from scipy.stats import binomtest
+
+    return float(binomtest(only_a, n, 0.5, alternative="two-sided").pvalue)
+
+
+# ------------------------------------------------------------------------------------ loading
+def _flat_metrics(text: str | None) -> dict[str, Any]:
+    """The metrics JSON flattened to scalar columns (nested keys joined by dots, lists as JSON)."""
+    try:
+        m = json.loads(text) if text else {}
+    except json.JSONDecodeError:
+        return {}
+    out: dict[str, Any] = {}
+
+    def walk(prefix: str, v: Any) -> None:
+        if isinstance(v, dict):
+            if not v and prefix:
+                out[prefix] = "{}"
+            for k, x in v.items():
+                walk(f"{prefix}.{k}" if prefix else str(k), x)
+        elif isinstance(v, list):
+            out[prefix] = json.dumps(v)
+        else:
+            out[prefix] = v
+
+    walk("", m)
+    return out
+
+
+def runs_frame(store: BatchStore) -> pd.DataFrame:
+    """One row per (scenario, strategy) of ``store``: the run columns, the family parameters, the
+    flattened metrics (columns already in the store keep the store's value) and, when the store
+    records invocations, the ``part`` of the batch each row belongs to."""
+    rows = store.rows()
+    params = [r.pop("params") or {} for r in rows]
+    extra = [_flat_metrics(r.pop("metrics", None)) for r in rows]
+    df = pd.DataFrame(rows)
+    if df.empty:
+        return df
+    for table in (params, extra):
+        add = pd.DataFrame(table, index=df.index)
+        new = [c for c in add.columns if c not in df.columns]
+        if new:
+            df = pd.concat([df, add[new]], axis=1)
+    df["success"] = pd.to_numeric(df["success"], errors="coerce").fillna(0).astype(int)
+    invs = _invocations(store)
+    if "invocation" in df.columns and invs:
+        part_of = {i["id"]: i.get("part", i["id"]) for i in invs}
+        df["part"] = df["invocation"].map(part_of)
+    return df
+
+
+def _invocations(store: BatchStore) -> list[dict[str, Any]]:
+    inv = getattr(store, "invocations", None)
+    if callable(inv):
+        return list(inv())
+    return [{"id": i, **x} for i, x in enumerate(store.get_meta("invocations") or [], start=1)]
+
+
 def load_runs(directory: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
-    """The batch's runs as a DataFrame (one row per (scenario, strategy), scenario parameters
-    as columns, no metrics JSON) and its meta table as a dict."""
+    """The batch's runs as a DataFrame (see :func:`runs_frame`) and its meta table as a dict."""
     db = Path(directory) / DB_NAME
     if not db.is_file():
         raise ConfigurationError(
             f"{directory}: no {DB_NAME} here; give the --out directory of an `npd-mpc batch` run")
-    with BatchStore(db) as store:
-        rows = store.rows()
+    try:
+        store = BatchStore(db, read_only=True)  # type: ignore[call-arg]
+    except TypeError:  # a store without a read-only mode
+        store = BatchStore(db)
+    with store:
+        df = runs_frame(store)
         meta = {k: json.loads(v) for k, v in store.conn.execute("SELECT key, value FROM meta")}
-    if not rows:
+        meta["invocations"] = _invocations(store) or meta.get("invocations")
+    if df.empty:
         raise ConfigurationError(f"{db}: the batch has no finished runs yet; run `npd-mpc batch` "
                                  "with the same arguments to fill it")
-    params = [r.pop("params") for r in rows]
-    for r in rows:
-        r.pop("metrics", None)
-    df = pd.DataFrame(rows)
-    pdf = pd.DataFrame(params).add_prefix("")
-    for c in pdf.columns:
-        if c not in df.columns:
-            df[c] = pdf[c].values
-    df["success"] = df["success"].fillna(0).astype(int)
     return df, meta
 
 
@@ -75,9 +181,9 @@ def write_report(directory: str | Path, *, figures: bool = True, parquet: bool =
     pq: Path | None = None
     if parquet:
         try:
-            df.to_parquet(out / "runs.parquet", index=False)
+            _parquet_ready(df).to_parquet(out / "runs.parquet", index=False)
             pq = out / "runs.parquet"
-        except ImportError:  # pragma: no cover - pyarrow is a dependency
+        except ImportError:  # pragma: no cover - pyarrow is in the batch extra
             pq = None
     figs = _figures(df, out / "figures") if figures else []
     summary = out / "summary.md"
@@ -85,25 +191,46 @@ def write_report(directory: str | Path, *, figures: bool = True, parquet: bool =
     return ReportFiles(summary, csv, pq, figs)
 
 
+def _parquet_ready(df: pd.DataFrame) -> pd.DataFrame:
+    """Columns of mixed Python types (e.g. a metric that is a number in some runs and text in
+    others) as text, which Parquet needs."""
+    out = df.copy()
+    for c in out.columns:
+        if out[c].dtype == object:
+            kinds = {type(v) for v in out[c].dropna()}
+            if len(kinds) > 1:
+                out[c] = out[c].map(lambda v: None if v is None or v is np.nan else str(v))
+    return out
+
+
 # ------------------------------------------------------------------------------------ tables
-def strategy_table(df: pd.DataFrame) -> pd.DataFrame:
-    """Per (strategy, family) and per strategy over all families: runs, success rate, failures,
+def strategy_table(df: pd.DataFrame, by_part: bool = False) -> pd.DataFrame:
+    """Per (strategy, family) and per strategy over all families (and per ``part`` first with
+    ``by_part``): runs, successes, success rate with its Wilson interval, contacts, failed runs,
     min clearance, object path / grasp error, completion time and MPC solve times."""
+    keys = (["part"] if by_part and "part" in df.columns else [])
     parts = []
-    for (strategy, family), g in df.groupby(["strategy", "family"], sort=True):
-        parts.append(_stats(g, strategy, family))
-    for strategy, g in df.groupby("strategy", sort=True):
-        parts.append(_stats(g, strategy, "all"))
+    for key, g in df.groupby([*keys, "strategy", "family"], sort=True):
+        parts.append(_stats(g, key[-2], key[-1], lead=dict(zip(keys, key[:len(keys)]))))
+    for key, g in df.groupby([*keys, "strategy"], sort=True):
+        key = key if isinstance(key, tuple) else (key,)
+        parts.append(_stats(g, key[-1], "all", lead=dict(zip(keys, key[:len(keys)]))))
     return pd.DataFrame(parts)
 
 
-def _stats(g: pd.DataFrame, strategy: str, family: str) -> dict[str, Any]:
+def _stats(g: pd.DataFrame, strategy: str, family: str, lead: dict[str, Any] | None = None
+           ) -> dict[str, Any]:
     ok = g[g["success"] == 1]
+    n, k = len(g), int((g["success"] == 1).sum())
+    lo, hi = wilson(k, n)
+    collided = int((g["collided"] == 1).sum())
+    failed = int(g["outcome"].isin(["error", "timeout", "diverged"]).sum())
     return {
-        "strategy": strategy, "family": family, "runs": len(g),
-        "success_rate": g["success"].mean(),
-        "collided": int((g["collided"] == 1).sum()),
-        "failed_runs": int(g["outcome"].isin(["error", "timeout", "diverged"]).sum()),
+        **(lead or {}),
+        "strategy": strategy, "family": family, "runs": n, "successes": k,
+        "success_rate": k / n if n else math.nan, "success_ci_low": lo, "success_ci_high": hi,
+        "collided": collided, "collision_rate": collided / n if n else math.nan,
+        "failed_runs": failed,
         "min_clearance_median_m": _median(g["min_clearance"]),
         "min_clearance_min_m": _min(g["min_clearance"]),
         "object_path_error_median_m": _median(g["max_object_path_error"]),
@@ -112,6 +239,18 @@ def _stats(g: pd.DataFrame, strategy: str, family: str) -> dict[str, Any]:
         "solve_ms_median": _median(g["solve_ms_median"]),
         "solve_ms_p95": _quantile(g["solve_ms_p95"], 0.95),
     }
+
+
+def _shown_strategy_table(table: pd.DataFrame) -> pd.DataFrame:
+    """The table as summary.md shows it: rates as ``k/n = r [lo, hi]``."""
+    t = table.copy()
+    t["success"] = [rate_text(int(k), int(n)) for k, n in zip(t["successes"], t["runs"])]
+    t["contacts"] = [rate_text(int(k), int(n)) for k, n in zip(t["collided"], t["runs"])]
+    drop = ["successes", "success_rate", "success_ci_low", "success_ci_high", "collided",
+            "collision_rate"]
+    front = [c for c in ("part", "strategy", "family", "runs", "success", "contacts")
+             if c in t.columns]
+    return t[front + [c for c in t.columns if c not in front and c not in drop]]
 
 
 def _finite(s: pd.Series) -> pd.Series:
@@ -132,6 +271,35 @@ def _min(s: pd.Series) -> float:
 def _quantile(s: pd.Series, q: float) -> float:
     s = _finite(s)
     return float(s.quantile(q)) if len(s) else math.nan
+
+
+def paired_comparison(df: pd.DataFrame, by_family: bool = True) -> pd.DataFrame | None:
+    """Each MPC strategy against each analytic strategy on the scenarios both ran: counts of
+    both / only the MPC / only the other / neither succeeding, and the exact McNemar p-value;
+    rows per family (with ``by_family``) and over all families. None without such pairs."""
+    wide = df.pivot_table(index="scenario_id", columns="strategy", values="success",
+                          aggfunc="first")
+    family = df.groupby("scenario_id")["family"].first()
+    mpcs = [s for s in wide.columns if str(s).startswith(MPC_PREFIX)]
+    others = [s for s in ANALYTIC if s in wide.columns]
+    rows = []
+    for m in mpcs:
+        for a in others:
+            both = wide[[m, a]].dropna()
+            groups = [("all", both)]
+            if by_family:
+                groups = [(f, both[family.loc[both.index] == f])
+                          for f in sorted(family.loc[both.index].unique())] + groups
+            for fam, g in groups:
+                if g.empty:
+                    continue
+                sm, sa = g[m] == 1, g[a] == 1
+                b, c = int((sm & ~sa).sum()), int((~sm & sa).sum())
+                rows.append({"mpc": m, "other": a, "family": fam, "scenarios": len(g),
+                             "both": int((sm & sa).sum()), "only_mpc": b, "only_other": c,
+                             "neither": int((~sm & ~sa).sum()),
+                             "mcnemar_p": mcnemar_exact(b, c)})
+    return pd.DataFrame(rows) if rows else None
 
 
 def feasibility_confusion(df: pd.DataFrame) -> pd.DataFrame | None:
@@ -174,7 +342,7 @@ def feasibility_by_family(df: pd.DataFrame) -> pd.DataFrame | None:
 
 def mpc_where_infeasible(df: pd.DataFrame) -> pd.DataFrame | None:
     """Per MPC strategy: scenarios the feasibility test calls infeasible, and the MPC's success
-    rate on them (and on the feasible ones)."""
+    rate on them (and on the feasible ones), with Wilson intervals."""
     verdict = (df[df["feasible"].notna()].groupby("scenario_id")["feasible"].first())
     if verdict.empty:
         return None
@@ -182,10 +350,13 @@ def mpc_where_infeasible(df: pd.DataFrame) -> pd.DataFrame | None:
     for strategy, g in df[df["strategy"].str.startswith(MPC_PREFIX)].groupby("strategy"):
         v = g["scenario_id"].map(verdict)
         inf, fea = g[v == 0], g[v == 1]
+        k_inf, k_fea = int((inf["success"] == 1).sum()), int((fea["success"] == 1).sum())
         rows.append({"strategy": strategy, "test_infeasible": len(inf),
-                     "success_where_infeasible": inf["success"].mean() if len(inf) else math.nan,
+                     "success_where_infeasible": k_inf / len(inf) if len(inf) else math.nan,
+                     "where_infeasible": rate_text(k_inf, len(inf)),
                      "test_feasible": len(fea),
-                     "success_where_feasible": fea["success"].mean() if len(fea) else math.nan})
+                     "success_where_feasible": k_fea / len(fea) if len(fea) else math.nan,
+                     "where_feasible": rate_text(k_fea, len(fea))})
     return pd.DataFrame(rows) if rows else None
 
 
@@ -224,6 +395,8 @@ def batch_command(b: dict[str, Any]) -> str:
         cmd += f" --duration {a['duration']:g}"
     if a.get("time_limit") is not None:
         cmd += f" --time-limit {a['time_limit']:g}"
+    if b.get("extend"):
+        cmd += " --extend"
     if b.get("scheduler"):
         cmd += f" --scheduler {b['scheduler']}"
     else:
@@ -251,35 +424,68 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
                 f"{mach.get('system')}); created {meta.get('created')}, last finished "
                 f"{meta.get('finished')}.", ""]
     out += ["## Per strategy and family", "",
-            "Success rate, contacts, failed runs (error/timeout/diverged), minimum clearance "
-            "[m] (median over runs; worst), max object path error and max grasp error [m] "
-            "(median over runs), completion time of successful runs [s] (median), MPC solve "
-            "time [ms] (median of run medians; 95th percentile of run p95s).", "",
-            markdown_table(strategy_table(df)), ""]
+            "Success and contacts as k/n = rate [95 % Wilson interval]; failed runs "
+            "(error/timeout/diverged); minimum clearance [m] (median over runs; worst); max "
+            "object path error and max grasp error [m] (median over runs); completion time of "
+            "successful runs [s] (median); MPC solve time [ms] (median of run medians; 95th "
+            "percentile of run p95s).", "",
+            markdown_table(_shown_strategy_table(strategy_table(df))), ""]
+    if "part" in df.columns and df["part"].nunique() > 1:
+        out += ["### Per part of the batch", "",
+                "This batch was extended (`--extend`): each part is one set of arguments (its "
+                "scenarios and strategies); rates per part, not pooled.", "",
+                markdown_table(_shown_strategy_table(
+                    strategy_table(df, by_part=True).query("family == 'all'"))), ""]
+    pairs = paired_comparison(df)
+    out += ["## Paired comparison: MPC against the analytic strategies", ""]
+    if pairs is None:
+        out += ["No scenario was run by both an MPC strategy and an analytic one.", ""]
+    else:
+        out += ["On every scenario both strategies ran: both succeed, only the MPC, only the "
+                "other, neither. `mcnemar_p`: exact two-sided McNemar test of only_mpc against "
+                "only_other (small p: the two strategies' success rates differ on these "
+                "scenarios; with few discordant pairs no difference can be shown).", "",
+                markdown_table(pairs), ""]
     fails = df[df["success"] != 1]
     if not fails.empty:
         why = pd.crosstab(fails["strategy"], fails["sim_status"].fillna(fails["outcome"]))
         why.index.name, why.columns.name = "strategy", ""
-        out += ["Why unsuccessful runs failed (simulation status: collision = contact, "
-                "infeasible = the strategy found no admissible plan, stopped = the controller "
-                "ended the run early, e.g. the MPC's safe stop on a blocked path; error, "
-                "timeout as recorded by the runner):", "", markdown_table(why, index=True), ""]
+        out += ["## Why unsuccessful runs failed", "",
+                "Simulation status: collision = contact, infeasible = the strategy found no "
+                "admissible plan, stopped = the controller ended the run early (e.g. the MPC's "
+                "safe stop on a blocked path), stalled = the team stopped making progress; "
+                "error, timeout as recorded by the runner.", "",
+                markdown_table(why, index=True), ""]
+        if "safe_stop_reason" in fails.columns:
+            reasons = fails["safe_stop_reason"].dropna()
+            reasons = reasons[reasons.astype(str) != ""]
+            if len(reasons):
+                top = reasons.astype(str).str.slice(0, 120).value_counts().head(8)
+                out += ["Most frequent MPC safe-stop reasons:", ""]
+                out += [f"- {n} x {r}" for r, n in top.items()] + [""]
+    if "auto_choice" in df.columns:
+        auto = df[df["strategy"] == "auto"]
+        if len(auto) and auto["auto_choice"].notna().any():
+            out += ["## What auto chose", "", markdown_table(pd.crosstab(
+                auto["auto_choice"].fillna("(none)"), auto["success"].map(
+                    {1: "succeeded", 0: "failed"})).rename_axis(index="choice", columns=""),
+                index=True), ""]
     conf = feasibility_confusion(df)
     out += ["## Feasibility test against simulation", ""]
     if conf is None:
         out += ["No reconfiguration runs with a feasibility verdict in this batch.", ""]
     else:
         n_inf = int(conf.loc["test: infeasible"].sum())
-        cons = conf.loc["test: infeasible", "avoided"] / n_inf if n_inf else math.nan
+        k_cons = int(conf.loc["test: infeasible", "avoided"])
         n_fea = int(conf.loc["test: feasible"].sum())
-        unsound = conf.loc["test: feasible", "not avoided"] / n_fea if n_fea else math.nan
+        k_uns = int(conf.loc["test: feasible", "not avoided"])
         out += ["Verdict of the analytic test (rows) against whether the reconfiguration "
                 "strategy actually avoided the obstacles (columns), one count per scenario.", "",
                 markdown_table(conf, index=True), "",
                 f"Conservativeness: of the scenarios the test calls infeasible, "
-                f"{_pct(cons)} were avoided all the same. Of those it calls feasible, "
-                f"{_pct(unsound)} were not avoided (the test is meant to be sufficient: this "
-                "should be 0 where its assumptions hold).", ""]
+                f"{rate_text(k_cons, n_inf)} were avoided all the same. Of those it calls "
+                f"feasible, {rate_text(k_uns, n_fea)} were not avoided (the test is meant to be "
+                "sufficient: this should be 0 where its assumptions hold).", ""]
         fam = feasibility_by_family(df)
         if fam is not None:
             out += ["Per family (no_admissible_target: the reconfiguration strategy found no "
@@ -294,11 +500,128 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
     return "\n".join(out)
 
 
-def _pct(x: float) -> str:
-    return "-" if not math.isfinite(x) else f"{100 * x:.1f}%"
-
-
 # ------------------------------------------------------------------------------------ figures
+def _axes(ax: Axes | None, figsize: tuple[float, float]) -> Axes:
+    if ax is not None:
+        return ax
+    import matplotlib.pyplot as plt
+
+    return plt.subplots(figsize=figsize)[1]
+
+
+def plot_success_rates(df: pd.DataFrame, ax: Axes | None = None) -> Axes:
+    """Success rate per family (groups) and strategy (bars, hatched), with 95 % Wilson
+    intervals as error bars and the run counts under the groups."""
+    ax = _axes(ax, (10, 4.2))
+    strategies = sorted(df["strategy"].unique())
+    families = sorted(df["family"].unique())
+    width = 0.8 / max(1, len(strategies))
+    hatches = ("", "//", "..", "xx", "\\\\", "oo", "--")
+    x = np.arange(len(families))
+    for k, s in enumerate(strategies):
+        rates, lo, hi = [], [], []
+        for f in families:
+            g = df[(df.strategy == s) & (df.family == f)]
+            n, kk = len(g), int((g["success"] == 1).sum())
+            r = kk / n if n else math.nan
+            a, b = wilson(kk, n)
+            rates.append(r)
+            lo.append(r - a if n else 0.0)
+            hi.append(b - r if n else 0.0)
+        ax.bar(x + k * width, rates, width, yerr=[lo, hi], capsize=2, label=s,
+               hatch=hatches[k % len(hatches)], edgecolor="black", linewidth=0.5)
+    counts = [df[df.family == f]["scenario_id"].nunique() for f in families]
+    ax.set_xticks(x + 0.4 - width / 2, [f"{f}\n({c} scenarios)" for f, c in zip(families, counts)])
+    ax.set_ylabel("success rate (95 % Wilson interval)")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    ax.set_title("Success rate per strategy and family")
+    return ax
+
+
+def plot_metric(df: pd.DataFrame, column: str, label: str, ax: Axes | None = None,
+                successful_only: bool = False) -> Axes:
+    """Box plot of one per-run metric per strategy (log scale when it spans decades)."""
+    ax = _axes(ax, (5, 3.5))
+    strategies = sorted(df["strategy"].unique())
+    src = df[df.success == 1] if successful_only else df
+    data = [_finite(src[src.strategy == s][column]).values if column in src else np.array([])
+            for s in strategies]
+    ax.boxplot([d if len(d) else [np.nan] for d in data], tick_labels=strategies)
+    ax.set_ylabel(label)
+    pos = [d[d > 0] for d in data if len(d)]
+    if pos and all(len(p) == len(d) for p, d in zip(pos, [d for d in data if len(d)])):
+        lo, hi = min(p.min() for p in pos), max(p.max() for p in pos)
+        if hi / lo > 1e3:
+            ax.set_yscale("log")
+    ax.tick_params(axis="x", rotation=30, labelsize=8)
+    return ax
+
+
+def plot_solve_times(df: pd.DataFrame, column: str = "solve_ms_median",
+                     ax: Axes | None = None) -> Axes:
+    """Histogram (log bins) of the per-run solve times of the MPC strategies [ms]."""
+    ax = _axes(ax, (5, 3.5))
+    mpc = [s for s in sorted(df["strategy"].unique()) if s.startswith(MPC_PREFIX)]
+    drawn = False
+    for s in mpc:
+        v = _finite(df[df.strategy == s][column]).values
+        v = v[v > 0]
+        if len(v):
+            bins = np.logspace(np.log10(v.min()), np.log10(v.max()) + 1e-9, 30).tolist()
+            ax.hist(v, bins=bins, alpha=0.6, label=s, histtype="stepfilled", edgecolor="black")
+            drawn = True
+    if drawn:
+        ax.set_xscale("log")
+        ax.legend(fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no MPC runs in this batch", ha="center", transform=ax.transAxes)
+    ax.set_xlabel(column.replace("solve_ms_", "per-run ") + " solve time [ms]")
+    ax.set_ylabel("runs")
+    return ax
+
+
+def success_panels(df: pd.DataFrame, columns: tuple[str, ...] = ("obstacle_size",
+                   "obstacle_distance")) -> list[tuple[str, str]]:
+    """(family, column) pairs with enough data for a success-against-parameter curve."""
+    out = []
+    for fam in sorted(df["family"].unique()):
+        g = df[df.family == fam]
+        for col in columns:
+            if col in g and g[col].notna().sum() >= 2 and g[col].nunique() >= 2:
+                out.append((fam, col))
+    return out
+
+
+def plot_success_vs(df: pd.DataFrame, family: str, column: str, ax: Axes | None = None,
+                    bins: int = 5) -> Axes:
+    """Success rate against a scenario parameter (quantile bins) in one family, one curve per
+    strategy with its own line style and marker, dodged sideways so coinciding curves stay
+    visible."""
+    ax = _axes(ax, (5, 3.5))
+    g = df[df.family == family]
+    strategies = sorted(df["strategy"].unique())
+    edges = np.unique(np.quantile(g[column].dropna(), np.linspace(0, 1, bins + 1)))
+    if len(edges) < 2:
+        edges = np.array([g[column].min(), g[column].max() + 1e-9])
+    mids = 0.5 * (edges[:-1] + edges[1:])
+    span = float(edges[-1] - edges[0]) or 1.0
+    dodge = 0.012 * span
+    for k, s in enumerate(strategies):
+        gs = g[g.strategy == s]
+        b = np.clip(np.digitize(gs[column], edges[1:-1]), 0, len(mids) - 1)
+        rates = [gs["success"][b == j].mean() if (b == j).any() else np.nan
+                 for j in range(len(mids))]
+        ls, marker = STYLES[k % len(STYLES)]
+        ax.plot(mids + (k - (len(strategies) - 1) / 2) * dodge, rates, linestyle=ls,
+                marker=marker, markersize=5, label=s, alpha=0.9)
+    ax.set_ylim(-0.05, 1.05)
+    ax.set_xlabel(f"{column.replace('_', ' ')} [m]")
+    ax.set_ylabel("success rate")
+    ax.set_title(family, fontsize=9)
+    return ax
+
+
 def _figures(df: pd.DataFrame, directory: Path) -> list[Path]:
     import matplotlib
 
@@ -306,87 +629,43 @@ def _figures(df: pd.DataFrame, directory: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     directory.mkdir(parents=True, exist_ok=True)
-    strategies = sorted(df["strategy"].unique())
-    families = sorted(df["family"].unique())
     paths = []
 
-    # success rate per strategy and family
-    fig, ax = plt.subplots(figsize=(9, 4))
-    width = 0.8 / max(1, len(strategies))
-    for k, s in enumerate(strategies):
-        rates = [df[(df.strategy == s) & (df.family == f)]["success"].mean() for f in families]
-        ax.bar(np.arange(len(families)) + k * width, rates, width, label=s)
-    ax.set_xticks(np.arange(len(families)) + 0.4 - width / 2, families)
-    ax.set_ylabel("success rate")
-    ax.set_ylim(0, 1.3)
-    ax.set_yticks(np.linspace(0, 1, 6))
-    ax.legend(fontsize=8, ncol=min(6, len(strategies)), loc="upper center")
-    ax.set_title("Success rate per strategy and family")
+    fig, ax = plt.subplots(figsize=(11, 4.2))
+    plot_success_rates(df, ax)
     paths.append(_save(fig, directory / "success_rate.png"))
 
-    # box plots per strategy
-    panels = [("min_clearance", "min clearance [m]"), ("max_object_path_error",
-              "max object path error [m]"), ("max_grasp_error", "max grasp error [m]"),
-              ("final_time", "completion time (successful) [s]")]
+    panels = [("min_clearance", "min clearance [m]", False),
+              ("max_object_path_error", "max object path error [m]", False),
+              ("max_grasp_error", "max grasp error [m]", False),
+              ("final_time", "completion time (successful) [s]", True)]
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
-    for ax, (col, label) in zip(axes.flat, panels):
-        src = df[df.success == 1] if col == "final_time" else df
-        data = [_finite(src[src.strategy == s][col]).values for s in strategies]
-        ax.boxplot([d if len(d) else [np.nan] for d in data], tick_labels=strategies)
-        ax.set_ylabel(label)
-        if col == "max_grasp_error" and any(len(d) and d.min() > 0 for d in data):
-            ax.set_yscale("log")  # spans many decades (numerical drift to real violations)
-        ax.tick_params(axis="x", rotation=30, labelsize=8)
+    for ax, (col, label, ok) in zip(axes.flat, panels):
+        plot_metric(df, col, label, ax, successful_only=ok)
     fig.suptitle("Per-run metrics by strategy")
     paths.append(_save(fig, directory / "metrics_boxplots.png"))
 
-    # solve-time distributions
-    mpc = [s for s in strategies if s.startswith(MPC_PREFIX)]
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for ax, col, label in ((axes[0], "solve_ms_median", "per-run median solve time [ms]"),
-                           (axes[1], "solve_ms_p95", "per-run p95 solve time [ms]")):
-        for s in mpc:
-            v = _finite(df[df.strategy == s][col]).values
-            v = v[v > 0]
-            if len(v):
-                bins = np.logspace(np.log10(v.min()), np.log10(v.max()) + 1e-9, 30)
-                ax.hist(v, bins=bins, alpha=0.6, label=s)
-        ax.set_xscale("log")
-        ax.set_xlabel(label)
-        ax.set_ylabel("runs")
-        if mpc:
-            ax.legend(fontsize=8)
-    if not mpc:
-        axes[0].text(0.5, 0.5, "no MPC runs in this batch", ha="center",
-                     transform=axes[0].transAxes)
+    plot_solve_times(df, "solve_ms_median", axes[0])
+    plot_solve_times(df, "solve_ms_p95", axes[1])
     fig.suptitle("MPC solve-time distributions")
     paths.append(_save(fig, directory / "solve_times.png"))
 
-    # success against obstacle size and distance, one row of panels per family
-    fig, axes = plt.subplots(len(families), 2, figsize=(11, 3.2 * len(families)), squeeze=False)
-    for row, fam in zip(axes, families):
-        g = df[df.family == fam]
-        for ax, col in zip(row, ("obstacle_size", "obstacle_distance")):
-            if col not in g or g[col].notna().sum() < 2:
-                ax.set_visible(False)
-                continue
-            edges = np.unique(np.quantile(g[col].dropna(), np.linspace(0, 1, 6)))
-            if len(edges) < 2:
-                ax.set_visible(False)
-                continue
-            mids = 0.5 * (edges[:-1] + edges[1:])
-            for s in strategies:
-                gs = g[g.strategy == s]
-                b = np.clip(np.digitize(gs[col], edges[1:-1]), 0, len(mids) - 1)
-                rates = [gs["success"][b == k].mean() if (b == k).any() else np.nan
-                         for k in range(len(mids))]
-                ax.plot(mids, rates, marker="o", label=s)
-            ax.set_ylim(-0.05, 1.05)
-            ax.set_xlabel(f"{col.replace('_', ' ')} [m]")
-            ax.set_ylabel("success rate")
-            ax.set_title(fam, fontsize=9)
-    axes[0][0].legend(fontsize=7, ncol=2)
-    fig.suptitle("Success against obstacle size and distance (quintile bins)")
+    cells = success_panels(df)
+    ncol = 2 if len(cells) > 1 else 1
+    nrow = max(1, math.ceil(len(cells) / ncol))
+    fig, axes = plt.subplots(nrow, ncol, figsize=(5.5 * ncol, 3.2 * nrow + 0.8), squeeze=False)
+    for ax, (fam, col) in zip(axes.flat, cells):
+        plot_success_vs(df, fam, col, ax)
+    for ax in list(axes.flat)[len(cells):]:
+        ax.remove()  # no empty panels
+    if not cells:
+        fig.text(0.5, 0.5, "no scenario parameters with two or more values", ha="center")
+    else:
+        handles, labels = axes.flat[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="upper center", ncol=min(7, len(labels)), fontsize=8,
+                   bbox_to_anchor=(0.5, 1.0))
+    fig.suptitle("Success against obstacle size and distance (quantile bins)", y=1.04)
     paths.append(_save(fig, directory / "success_vs_obstacle.png"))
     return paths
 
@@ -395,6 +674,6 @@ def _save(fig: Any, path: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path

@@ -31,6 +31,13 @@ class RunOutcome:
     result: SimulationResult | None
     files: dict[str, Path] = field(default_factory=dict)
 
+    def to_dataframe(self) -> Any:
+        """The metrics as a one-row pandas DataFrame (see
+        :func:`npd_mpc.tables.outcome_frame`; needs the ``batch`` extra)."""
+        from .tables import outcome_frame
+
+        return outcome_frame(self)
+
     def summary_lines(self) -> list[str]:
         """Three lines for the terminal."""
         m = self.metrics

@@ -136,6 +136,13 @@ class SimulationResult:
         ee = np.asarray(self.team.sym.ee_positions.map(k)(self.q.T))  # (2, K N), N per sample
         return ee.reshape(2, k, n).mean(axis=2).T
 
+    def to_dataframe(self) -> Any:
+        """The run as a pandas DataFrame, one row per step (see
+        :func:`npd_mpc.tables.simulation_frame`; needs the ``batch`` extra)."""
+        from .tables import simulation_frame
+
+        return simulation_frame(self)
+
     def to_csv(self, path: str | Path) -> Path:
         """Write ``t, x1,y1,phi1,alpha1,beta1, ..., ux,uy,ur1..urN,ut1..utN``, one row per
         control period (plus the final state). Returns the path."""

@@ -53,7 +53,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from ..errors import ConfigurationError, GeometryError
+from ..errors import GeometryError
 from .analytic import convex_hull, prism_distance, swept_core
 from .shapes import _finite, _Obstacle, _positive, _vec2
 
@@ -78,13 +78,9 @@ def _fcl() -> Any:
 
 def require_trimesh() -> Any:
     """The trimesh module, or a one-line error naming the extra that installs it."""
-    try:
-        import trimesh
-    except ImportError:
-        raise ConfigurationError(
-            "mesh obstacles read from files need trimesh, in the 'mesh' extra: "
-            "pip install 'npd_mpc[mesh]'") from None
-    return trimesh
+    from ..extras import require
+
+    return require("trimesh", "mesh", "mesh obstacles read from files (trimesh)")
 
 
 @lru_cache(maxsize=32)

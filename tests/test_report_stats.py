@@ -1,0 +1,151 @@
+"""The batch report's statistics (Wilson intervals, exact McNemar, paired counts), its complete
+runs.csv, batch parts, and the figures' axes (legend, distinct styles, no empty panels)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import pandas as pd  # noqa: E402
+import pytest  # noqa: E402
+from test_batch import standin_run  # noqa: E402
+
+from npd_mpc.batch import DB_NAME, BatchConfig, run_batch  # noqa: E402
+from npd_mpc.report import (  # noqa: E402
+    load_runs,
+    mcnemar_exact,
+    paired_comparison,
+    plot_success_rates,
+    plot_success_vs,
+    success_panels,
+    summary_markdown,
+    wilson,
+    write_report,
+)
+
+STRATEGIES = ("auto", "offset", "reconfiguration", "mpc-osqp")
+
+
+def rich_run(scenario: Any, strategy: str) -> dict[str, Any]:
+    """The stand-in metrics plus what real runs add: auto's choice, the MPC's safe stop and
+    route, nested dicts."""
+    m = standin_run(scenario, strategy)
+    if strategy == "auto":
+        m["auto_choice"] = "reconfiguration" if scenario.n_robots % 2 else "offset"
+    if strategy.startswith("mpc"):
+        m["safe_stop"] = not m["success"]
+        m["safe_stop_reason"] = "" if m["success"] else "no admissible plan (stand-in)"
+        m["fallbacks"] = {"shifted": 1, "safe_stop": int(not m["success"])}
+        m["mpc_route"] = {"initial": "left", "final": "left", "n_switches": 0,
+                          "switches": [], "share": {"left": 1.0}}
+    return m
+
+
+@pytest.fixture(scope="module")
+def batch_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("batch")
+    run_batch(BatchConfig(families="all", count=12, seed=3, strategies=STRATEGIES, out=out,
+                          workers=0, progress=False), rich_run)
+    return out
+
+
+def test_wilson_against_published_values() -> None:
+    # Wilson score intervals (z = 1.96): Newcombe (1998), Table I, and the closed forms at 0 / n
+    assert wilson(81, 263) == pytest.approx((0.2553, 0.3662), abs=1e-4)
+    assert wilson(15, 148) == pytest.approx((0.0624, 0.1605), abs=1e-4)
+    assert wilson(0, 20) == pytest.approx((0.0, 0.1611), abs=1e-4)
+    assert wilson(1, 1) == pytest.approx((0.2065, 1.0), abs=1e-4)
+    assert all(math.isnan(x) for x in wilson(0, 0))
+
+
+def test_mcnemar_exact_p_values() -> None:
+    # two-sided exact binomial test of the discordant pairs, closed forms
+    assert mcnemar_exact(5, 0) == pytest.approx(2 * 0.5**5)
+    assert mcnemar_exact(3, 3) == pytest.approx(1.0)
+    assert mcnemar_exact(1, 7) == pytest.approx(2 * sum(math.comb(8, k) for k in (0, 1)) / 2**8)
+    assert mcnemar_exact(0, 0) == 1.0
+
+
+def test_paired_counts_agree_with_the_rows(batch_dir: Path) -> None:
+    df, _ = load_runs(batch_dir)
+    pairs = paired_comparison(df)
+    assert pairs is not None
+    assert set(pairs["other"]) == {"auto", "offset", "reconfiguration"}
+    row = pairs[(pairs.other == "offset") & (pairs.family == "all")].iloc[0]
+    m = df[df.strategy == "mpc-osqp"].set_index("scenario_id")["success"]
+    o = df[df.strategy == "offset"].set_index("scenario_id")["success"]
+    assert row.scenarios == 12
+    assert row.both == int(((m == 1) & (o == 1)).sum())
+    assert row.only_mpc == int(((m == 1) & (o == 0)).sum())
+    assert row.only_other == int(((m == 0) & (o == 1)).sum())
+    assert row.both + row.only_mpc + row.only_other + row.neither == 12
+    assert row.mcnemar_p == pytest.approx(mcnemar_exact(row.only_mpc, row.only_other))
+    fam = pairs[(pairs.other == "offset") & (pairs.family != "all")]
+    assert fam.scenarios.sum() == 12
+
+
+def test_runs_csv_is_complete(batch_dir: Path) -> None:
+    files = write_report(batch_dir, figures=False)
+    csv = pd.read_csv(files.csv)
+    assert len(csv) == 48 and "metrics" not in csv.columns
+    for col in ("auto_choice", "safe_stop_reason", "fallbacks.safe_stop", "mpc_route.initial",
+                "mpc_route.n_switches", "solve_time_ms.median", "obstacle_size", "n_robots"):
+        assert col in csv.columns, col
+    auto = csv[csv.strategy == "auto"]
+    assert set(auto.auto_choice) == {"reconfiguration", "offset"}
+    stopped = csv[(csv.strategy == "mpc-osqp") & (csv.success == 0)]
+    assert len(stopped) and (stopped.safe_stop_reason == "no admissible plan (stand-in)").all()
+    assert json.loads(csv[csv.strategy == "mpc-osqp"]["mpc_route.switches"].iloc[0]) == []
+    text = files.summary.read_text()
+    assert "## Paired comparison" in text and "mcnemar_p" in text
+    assert "Most frequent MPC safe-stop reasons" in text and "## What auto chose" in text
+    n = int((csv.strategy == "offset").sum())
+    k = int(csv[csv.strategy == "offset"].success.sum())
+    lo, hi = wilson(k, n)
+    assert f"{k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]" in text
+
+
+def test_extended_batches_are_reported_per_part(batch_dir: Path, tmp_path: Path) -> None:
+    """A store that records invocations and parts (``runs.invocation``): a table per part."""
+    db = tmp_path / DB_NAME
+    db.write_bytes((batch_dir / DB_NAME).read_bytes())
+    with sqlite3.connect(db) as conn:
+        conn.execute("ALTER TABLE runs ADD COLUMN invocation INTEGER")
+        conn.execute("UPDATE runs SET invocation = CASE WHEN strategy = 'mpc-osqp' THEN 2 "
+                     "ELSE 1 END")
+        inv = json.loads(conn.execute("SELECT value FROM meta WHERE key = 'invocations'")
+                         .fetchone()[0])
+        inv = [dict(inv[0], part=1), dict(inv[0], part=2, extend=True)]
+        conn.execute("UPDATE meta SET value = ? WHERE key = 'invocations'", (json.dumps(inv),))
+    df, meta = load_runs(tmp_path)
+    assert set(df["part"]) == {1, 2}
+    assert (df[df.strategy == "mpc-osqp"]["part"] == 2).all()
+    text = summary_markdown(df, meta, [])
+    assert "### Per part of the batch" in text and "--extend" in text
+
+
+def test_figures_have_legends_distinct_styles_and_no_empty_panels(batch_dir: Path) -> None:
+    df, _ = load_runs(batch_dir)
+    fig, ax = plt.subplots()
+    plot_success_rates(df, ax)
+    assert ax.get_legend() is not None
+    assert len(ax.get_legend().get_texts()) == len(STRATEGIES)
+    plt.close(fig)
+    cells = success_panels(df)
+    assert cells and all(df[df.family == f][c].nunique() >= 2 for f, c in cells)
+    assert not success_panels(df.assign(obstacle_size=1.0, obstacle_distance=float("nan")))
+    fig, ax = plt.subplots()
+    plot_success_vs(df, *cells[0], ax=ax)
+    lines = ax.get_lines()
+    assert len(lines) == len(STRATEGIES)
+    assert len({(ln.get_linestyle(), ln.get_marker()) for ln in lines}) == len(STRATEGIES)
+    xs = [tuple(ln.get_xdata()) for ln in lines]
+    assert len(set(xs)) == len(xs)  # dodged: coinciding curves do not hide each other
+    plt.close(fig)
