@@ -1,6 +1,6 @@
 """Seeded scenario families: the same ``(family, seed, index)`` always gives the same scenario.
 
-Four families exercise the avoidance regimes (issue #6):
+Four families exercise the avoidance regimes:
 
 - ``small-hole``: low obstacles (below the arms, hit only by platforms) of varied size and distance
   in the path of one or more platforms: the internal-reconfiguration regime, straddling the

@@ -1,10 +1,15 @@
 """Figures of a run: top-view snapshots (thesis Fig. 4.1), time series, and an animated GIF.
 
+Every function draws on an optional matplotlib ``ax`` (``axes`` for the five time-series panels)
+and makes its own figure without one: ``plot_*`` return the axes, ``snapshots`` / ``timeseries``
+/ ``figure_panels`` / ``animate`` write a file and return its path.
+
 Imported only when figures are requested (matplotlib is slow to import); uses the Agg backend.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,6 +32,10 @@ _ROBOT_COLORS = plt.get_cmap("tab10")
 
 def _draw_obstacles(ax: Axes, world: Any, t: float, alpha: float = 1.0, outline: bool = False
                     ) -> None:
+    from matplotlib.collections import PolyCollection
+
+    from .geometry import MeshObstacle
+
     for o in world.obstacles:
         core, r = o.footprint(t)
         low = o.top <= 0.5 * min(rg.arm_height for rg in world.geometry.robots)
@@ -34,10 +43,43 @@ def _draw_obstacles(ax: Axes, world: Any, t: float, alpha: float = 1.0, outline:
         kw: dict[str, Any] = {"facecolor": face, "edgecolor": "#702020", "alpha": alpha,
                               "hatch": "//" if low and not outline else None, "lw": 1.0,
                               "zorder": 6}
-        if len(core) == 1:
+        if isinstance(o, MeshObstacle):  # the triangles seen from above, and their hull
+            if not outline:
+                ax.add_collection(PolyCollection(list(o.triangles_xy(t)), facecolors=face,
+                                                 edgecolors="none", alpha=alpha, zorder=6))
+            ax.add_patch(patches.Polygon(np.asarray(core), closed=True, fill=False,
+                                         ec="#702020", lw=0.8, ls="--", alpha=alpha, zorder=6))
+        elif len(core) == 1:
             ax.add_patch(patches.Circle(core[0], r, **kw))
         else:
             ax.add_patch(patches.Polygon(np.asarray(core), closed=True, **kw))
+
+
+def team_extent(result: SimulationResult, scenario: Scenario, world: Any = None,
+                reach: float = 1.0) -> tuple[float, float, float, float]:
+    """(x0, x1, y0, y1) [m]: the box the team (platforms, arms, object) occupies over the run,
+    padded by a platform radius and 0.5 m, grown by at most ``reach`` [m] to show the obstacles
+    next to it: the view of the snapshots, whatever the world's size."""
+    q = result.q
+    ee = np.asarray(result.team.sym.ee_positions.map(len(q))(q.T))  # (2, K N)
+    xs = np.concatenate([q[:, 0::DOF_PER_ROBOT].ravel(), ee[0]])
+    ys = np.concatenate([q[:, 1::DOF_PER_ROBOT].ravel(), ee[1]])
+    spec = scenario.team
+    pad = max(spec.platform_radius, 0.5 * max(spec.platform_size), spec.object_radius) + 0.5
+    box = [float(xs.min()) - pad, float(xs.max()) + pad, float(ys.min()) - pad,
+           float(ys.max()) + pad]
+    near = [box[0] - reach, box[1] + reach, box[2] - reach, box[3] + reach]
+    out = list(box)
+    for o in (world.obstacles if world is not None else ()):
+        core, r = o.footprint(float(result.t[0]))
+        ox = [p[0] for p in core]
+        oy = [p[1] for p in core]
+        lo_x, hi_x, lo_y, hi_y = min(ox) - r, max(ox) + r, min(oy) - r, max(oy) + r
+        if hi_x < near[0] or lo_x > near[1] or hi_y < near[2] or lo_y > near[3]:
+            continue
+        out = [min(out[0], max(lo_x, near[0])), max(out[1], min(hi_x, near[1])),
+               min(out[2], max(lo_y, near[2])), max(out[3], min(hi_y, near[3]))]
+    return out[0], out[1], out[2], out[3]
 
 
 def _draw_team(ax: Axes, result: SimulationResult, scenario: Scenario, k: int, alpha: float,
@@ -86,7 +128,8 @@ def _snapshot_indices(result: SimulationResult, count: int) -> list[int]:
 
 def draw_snapshots(ax: Axes, result: SimulationResult, scenario: Scenario, world: Any,
                    count: int = 8) -> list[int]:
-    """Draw ``count`` regular snapshots and the object's path on ``ax``; returns the indices."""
+    """Draw ``count`` regular snapshots and the object's path on ``ax``, zoomed to the team's
+    neighbourhood (:func:`team_extent`; obstacles beyond it are clipped); returns the indices."""
     idx = _snapshot_indices(result, count)
     moving = any(o.velocity != (0.0, 0.0) for o in world.obstacles)
     for n, k in enumerate(idx):
@@ -100,55 +143,106 @@ def draw_snapshots(ax: Axes, result: SimulationResult, scenario: Scenario, world
     for i in range(result.team.n_robots):
         ax.plot(result.q[:, DOF_PER_ROBOT * i], result.q[:, DOF_PER_ROBOT * i + 1], ":",
                 color=_ROBOT_COLORS(i % 10), lw=0.8, zorder=2)
-    ax.set_aspect("equal")
+    x0, x1, y0, y1 = team_extent(result, scenario, world)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.autoscale_view()
-    ax.margins(0.05)
     return idx
 
 
-def snapshots(result: SimulationResult, scenario: Scenario, world: Any, path: str | Path,
-              count: int = 8) -> Path:
+def _figure_of(ax: Axes | None, figsize: tuple[float, float]) -> tuple[Any, Axes, bool]:
+    """(figure, axes, whether this call created the figure)."""
+    if ax is not None:
+        return ax.get_figure(), ax, False
+    fig, new = plt.subplots(figsize=figsize)
+    return fig, new, True
+
+
+def _finish(fig: Any, path: str | Path | None, own: bool, dpi: int) -> Path | None:
+    if path is None:
+        return None
+    path = Path(path)
+    if own:
+        fig.tight_layout()
+    fig.savefig(path, dpi=dpi, bbox_inches="tight")
+    if own:
+        plt.close(fig)
+    return path
+
+
+def plot_snapshots(result: SimulationResult, scenario: Scenario, world: Any, count: int = 8,
+                   ax: Axes | None = None) -> Axes:
     """Top view: platforms, arms, object and obstacles at ``count`` regular instants, and the
-    object's path (thesis Fig. 4.1)."""
-    fig, ax = plt.subplots(figsize=(11, 4.5))
+    object's path (thesis Fig. 4.1), with title and legend, on ``ax`` (default: a new figure)."""
+    _, ax, _ = _figure_of(ax, (11, 4.5))
     idx = draw_snapshots(ax, result, scenario, world, count)
     times = ", ".join(f"{result.t[k]:.1f}" for k in idx)
     ax.set_title(f"{scenario.name} / {scenario.strategy.kind}: snapshots at t = {times} s",
                  fontsize=10)
     ax.legend(loc="upper left", fontsize=8, ncols=2)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    return ax
 
 
-def figure_panels(panels: list[tuple[str, SimulationResult, Scenario, Any]], path: str | Path,
-                  count: int = 8) -> Path:
-    """Several runs' snapshots stacked, one panel each (e.g. thesis Fig. 4.1 (a), (b), (c))."""
-    fig, axs = plt.subplots(len(panels), 1, figsize=(11, 3.6 * len(panels)), squeeze=False)
-    for ax, (title, result, scenario, world) in zip(axs[:, 0], panels):
+def snapshots(result: SimulationResult, scenario: Scenario, world: Any, path: str | Path,
+              count: int = 8, ax: Axes | None = None) -> Path:
+    """:func:`plot_snapshots` saved to ``path`` (PNG); returns the path."""
+    own = ax is None
+    ax = plot_snapshots(result, scenario, world, count, ax)
+    saved = _finish(ax.get_figure(), path, own, 120)
+    assert saved is not None
+    return saved
+
+
+def figure_panels(panels: list[tuple[str, SimulationResult, Scenario, Any]],
+                  path: str | Path, count: int = 8, axes: Sequence[Axes] | None = None
+                  ) -> Path:
+    """Several runs' snapshots stacked, one panel each (e.g. thesis Fig. 4.1 (a), (b), (c)), on
+    ``axes`` (one per panel; default: a new figure), saved to ``path``."""
+    own = axes is None
+    if axes is None:
+        _, axs = plt.subplots(len(panels), 1, figsize=(11, 3.6 * len(panels)), squeeze=False)
+        axes = list(axs[:, 0])
+    axes = list(axes)
+    for ax, (title, result, scenario, world) in zip(axes, panels):
         draw_snapshots(ax, result, scenario, world, count)
         ax.set_title(title, fontsize=10)
-    axs[0, 0].legend(loc="upper left", fontsize=8, ncols=2)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    return path
+    axes[0].legend(loc="upper left", fontsize=8, ncols=2)
+    saved = _finish(axes[0].get_figure(), path, own, 110)
+    assert saved is not None
+    return saved
 
 
 def timeseries(result: SimulationResult, scenario: Scenario, path: str | Path,
-               world: Any = None) -> Path:
+               world: Any = None, axes: Sequence[Axes] | None = None) -> Path:
+    """:func:`plot_timeseries` saved to ``path`` (PNG); returns the path."""
+    own = axes is None
+    axs = plot_timeseries(result, scenario, world, axes)
+    if own:
+        fig = axs[0].get_figure()
+        assert fig is not None
+        fig.suptitle(f"{scenario.name} / {scenario.strategy.kind}", fontsize=10)
+    saved = _finish(axs[0].get_figure(), path, own, 110)
+    assert saved is not None
+    return saved
+
+
+def plot_timeseries(result: SimulationResult, scenario: Scenario, world: Any = None,
+                    axes: Sequence[Axes] | None = None) -> list[Axes]:
     """phi_i - theta, Y_i, the commanded object velocity (travel frame), the minimum clearance and
-    the grasp error over time."""
+    the grasp error over time, on five ``axes`` (default: a new figure); returns the axes."""
     frame = TravelFrame.of(scenario.command_velocity())
     t = result.t
     n = result.team.n_robots
     Y = np.array([arm_points(result.team, q)[:, 1] for q in result.q])
-    fig, axs = plt.subplots(5, 1, figsize=(8, 10), sharex=True)
+    if axes is None:
+        _, axs_ = plt.subplots(5, 1, figsize=(8, 10), sharex=True)
+        axs = list(axs_)
+    else:
+        axs = list(axes)
+        if len(axs) != 5:
+            raise ValueError(f"plot_timeseries draws 5 panels; got {len(axs)} axes")
     for i in range(n):
         c = _ROBOT_COLORS(i % 10)
         axs[0].plot(t, wrap(result.q[:, DOF_PER_ROBOT * i + 2] - frame.theta), color=c,
@@ -189,28 +283,23 @@ def timeseries(result: SimulationResult, scenario: Scenario, path: str | Path,
     axs[4].set_xlabel("t [s]")
     for ax in axs:
         ax.grid(alpha=0.3)
-    fig.suptitle(f"{scenario.name} / {scenario.strategy.kind}", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return axs
 
 
 def animate(result: SimulationResult, scenario: Scenario, world: Any, path: str | Path,
-            fps: int = 15, max_frames: int = 120) -> Path:
-    """An animated GIF of the run (matplotlib's PillowWriter); artists are updated, not redrawn."""
+            fps: int = 15, max_frames: int = 120, ax: Axes | None = None) -> Path:
+    """An animated GIF of the run (matplotlib's PillowWriter) drawn on ``ax`` (default: a new
+    figure), zoomed to the team's neighbourhood; artists are updated, not redrawn."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     team = result.team
     n = team.n_robots
     idx = _snapshot_indices(result, min(max_frames, len(result.t)))
     pc = result.object_path()
-    allx = np.concatenate([result.q[:, 0::DOF_PER_ROBOT].ravel(), pc[:, 0]])
-    ally = np.concatenate([result.q[:, 1::DOF_PER_ROBOT].ravel(), pc[:, 1]])
-    fig, ax = plt.subplots(figsize=(9, 4))
-    ax.set_xlim(allx.min() - 1.5, allx.max() + 1.5)
-    ax.set_ylim(ally.min() - 1.5, ally.max() + 1.5)
+    fig, ax, own = _figure_of(ax, (9, 4))
+    x0, x1, y0, y1 = team_extent(result, scenario, world)
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
@@ -261,5 +350,6 @@ def animate(result: SimulationResult, scenario: Scenario, world: Any, path: str 
     anim = FuncAnimation(fig, draw, frames=idx, blit=False)
     path = Path(path)
     anim.save(path, writer=PillowWriter(fps=fps), dpi=72)
-    plt.close(fig)
+    if own:
+        plt.close(fig)
     return path

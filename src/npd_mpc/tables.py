@@ -70,13 +70,14 @@ def compare(scenarios: Scenario | str | Path | Sequence[Scenario | str | Path],
     """
     pd = require("pandas", "batch", "npd_mpc.compare()")
     from .run import run_scenario
-    from .scenario import STRATEGY_KINDS, Scenario, load_scenario
+    from .scenario import STRATEGY_KINDS, Scenario, load_scenario, scenario_from_dict
 
     if isinstance(scenarios, (Scenario, str, Path)):
         scenarios = [scenarios]
     scs = [s if isinstance(s, Scenario) else load_scenario(s) for s in scenarios]
     if duration is not None:  # validated (model_copy would not check the new value)
-        scs = [Scenario.model_validate(s.model_dump() | {"duration": duration}) for s in scs]
+        scs = [scenario_from_dict(s.model_dump() | {"duration": duration},
+                                  f"compare(duration={duration})") for s in scs]
     kinds = [k.strip() for k in strategies.split(",")] if isinstance(strategies, str) \
         else list(strategies)
     from .errors import ScenarioError
