@@ -346,3 +346,23 @@ def test_time_to_contact_with_a_3d_mesh_is_not_late(team: Team) -> None:
     shifted = lambda s: Q0 + np.tile([s * v[0], s * v[1], 0.0, 0.0, 0.0], 3)  # noqa: E731
     assert world.min_clearance(shifted(tc)) <= 1e-4 + 1e-9
     assert all(world.min_clearance(shifted(s)) > 0.0 for s in np.linspace(0.0, tc - 1e-3, 40))
+
+
+def test_packaged_mesh_files_match_the_top_level_ones() -> None:
+    packaged = {p.name: p.read_bytes()
+                for p in (ROOT / "src" / "npd_mpc" / "scenarios").glob("*.stl")}
+    top = {p.name: p.read_bytes() for p in (ROOT / "scenarios").glob("*.stl")}
+    assert packaged == top and "rock.stl" in top
+
+
+def test_simulator_minimum_mode_is_exact_with_a_mesh(team: Team) -> None:
+    """The simulator's compiled per-step bound uses the mesh's enclosing prism: the minimum
+    clearance of the cheap mode equals the every-step one."""
+    from npd_mpc import ConstantInput, simulate
+
+    world = World(team, mixed_geometry(), [tilted_box(0.5, center=(4.0, 1.2))])
+    u = ConstantInput([1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+    runs = [simulate(team, Q0, u, 6.0, world=world, clearance=mode)
+            for mode in ("every_step", "minimum")]
+    assert math.isfinite(runs[0].min_clearance)
+    assert runs[1].min_clearance == pytest.approx(runs[0].min_clearance, abs=1e-12)
