@@ -139,10 +139,14 @@ def test_a_missing_extra_is_one_line_naming_it(monkeypatch: pytest.MonkeyPatch,
     assert err == ("npd-mpc: error: npd-mpc report needs the 'batch' extra: "
                    "pip install 'npd_mpc[batch]'")
     monkeypatch.setitem(sys.modules, "trimesh", None)
-    from npd_mpc.geometry.mesh import require_trimesh
+    from npd_mpc.geometry import mesh
 
-    with pytest.raises(ConfigurationError, match=r"pip install 'npd_mpc\[mesh\]'"):
-        require_trimesh()
+    mesh._read_mesh.cache_clear()
+    sc = npd.load_scenario("mesh-rock")  # listing and loading work without the extra
+    with pytest.raises(ConfigurationError, match=r"needs the 'mesh' extra: pip install "
+                       r"'npd_mpc\[mesh\]'"):
+        sc.build_world()
+    mesh._read_mesh.cache_clear()
 
 
 def test_no_issue_numbers_in_the_source() -> None:

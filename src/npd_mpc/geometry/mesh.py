@@ -80,7 +80,7 @@ def require_trimesh() -> Any:
     """The trimesh module, or a one-line error naming the extra that installs it."""
     from ..extras import require
 
-    return require("trimesh", "mesh", "mesh obstacles read from files (trimesh)")
+    return require("trimesh", "mesh", "reading mesh files (shape = \"mesh\")")
 
 
 @lru_cache(maxsize=32)

@@ -210,6 +210,8 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>",
             Scenario.build_obstacles(sc, only=k)
         except GeometryError as e:
             raise ScenarioError(f"{source}: obstacles[{k}]: {e}") from None
+        except ConfigurationError:  # a mesh file without the mesh extra: said when it is built
+            pass
     return sc
 
 
