@@ -315,13 +315,16 @@ def test_mesh_scenario_loads_relative_paths_and_runs(tmp_path: Path) -> None:
         load_scenario(tmp_path / "bad.toml")
 
 
-@pytest.mark.parametrize("mesh", [tilted_box(0.5, center=(2.0, 0.9)), l_shape()],
-                         ids=["convex", "non-convex"])
-def test_mesh_swept_distance_bounds_dense_samples(mesh: MeshObstacle) -> None:
-    """The swept distance is never above any pose's distance along the motion, and within the
-    Lipschitz gap of the densest samples (spacing 2 mm: at most 1 mm + the method's 1e-4 m
-    below)."""
-    body = ([(0.0, 0.0)], 0.35, 0.0, 0.3, 0.0)  # a cylinder platform at the origin
+@pytest.mark.parametrize("convex", [True, False], ids=["convex", "non-convex"])
+@pytest.mark.parametrize("body", [([(0.0, 0.0)], 0.35, 0.0, 0.3, 0.0),  # a cylinder platform
+                                  ([(0.0, 0.0), (1.0, 0.3)], 0.0, 0.6, 0.6, 0.05)],  # a capsule
+                         ids=["cylinder", "capsule"])
+def test_mesh_swept_distance_bounds_dense_samples(convex: bool, body: tuple) -> None:
+    """The swept distance is never above any pose's distance along the motion (up to the BVH
+    distance's own scatter, 5e-6 m, for the non-convex mesh) and close below the densest
+    samples: convex, 1e-5 m (the golden-section bracket and the evaluations' accuracy);
+    non-convex, the branch and bound's 1e-4 m plus the samples' spacing (2 mm: 1 mm)."""
+    mesh = tilted_box(0.5, center=(2.0, 0.9)) if convex else l_shape()
     segs = [((0.0, 0.0), (2.0, 0.2)), ((2.0, 0.2), (5.0, -0.3))]
     got = mesh.swept_distance(body, segs)
     samples = []
@@ -330,8 +333,8 @@ def test_mesh_swept_distance_bounds_dense_samples(mesh: MeshObstacle) -> None:
             p = (a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1]))
             samples.append(mesh.distance(body, shift=(-p[0], -p[1]))[0])
     lowest = min(samples)
-    assert got <= lowest + 1e-12
-    assert got >= lowest - 1e-3 - 1e-4
+    assert got <= lowest + (1e-9 if convex else 5e-6)
+    assert got >= lowest - (1e-5 if convex else 1e-3 + 1e-4)
     # a finite cutoff: the same verdict against it
     for cut in (lowest - 0.05, lowest + 0.05):
         assert (mesh.swept_distance(body, segs, cutoff=cut) >= cut) == (got >= cut)

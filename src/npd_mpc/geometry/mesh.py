@@ -451,9 +451,9 @@ class MeshObstacle(_Obstacle):
         - extruded convex parts: the exact analytic swept distance (the swept body is again a
           rounded prism);
         - convex parts: the distance is convex along a straight translation, so a
-          golden-section search finds the closest offset to ``tol`` [m], and the support gap of
-          the swept body (body + segment) along FCL's normal there bounds the minimum from below
-          (tight at the optimum);
+          golden-section search brackets the closest offset to ``tol`` [m]; the minimum is then
+          bounded below by the bracket's best value minus its length (1-Lipschitz), and by the
+          support gap of the swept body (body + segment) along FCL's normals;
         - non-convex parts: branch and bound over sub-segments, each bounded below by the
           larger of the Lipschitz bound (f0 + f1 - L) / 2 and the exact swept distance to the
           part's enclosing prism, halving the lowest until it is within 1e-4 m of the best
@@ -500,7 +500,8 @@ class MeshObstacle(_Obstacle):
         phi = 0.5 * (math.sqrt(5.0) - 1.0)
         u1, u2 = hi - phi * (hi - lo), lo + phi * (hi - lo)
         r1, r2 = at(u1), at(u2)
-        while (hi - lo) * length > tol and min(r1[0], r2[0]) >= min(cutoff, math.inf):
+        while (hi - lo) * length > tol and not (cutoff < math.inf and
+                                                 min(r1[0], r2[0]) < cutoff):
             if r1[0] <= r2[0]:
                 hi, u2, r2 = u2, u1, r1
                 u1 = hi - phi * (hi - lo)
@@ -514,8 +515,10 @@ class MeshObstacle(_Obstacle):
         d_best = min(c[0] for c in cands)
         if d_best < cutoff < math.inf:
             return min(d_best, lb_hull)  # certainly below the cutoff
-        # a lower bound of the minimum over the whole segment: the swept body's support gap
-        bound = lb_hull
+        # a lower bound of the minimum over the whole segment: the minimiser of the convex
+        # distance stays in the bracket [lo, hi] and the distance is 1-Lipschitz in the offset;
+        # and the swept body's support gap along the normals found
+        bound = max(lb_hull, min(r1[0], r2[0]) - (hi - lo) * length)
         for c in cands:
             n = c[3]
             h_body = _support(body, (-n[0], -n[1], -n[2])) + max(
