@@ -633,7 +633,7 @@ def _figures(df: pd.DataFrame, directory: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(11, 4.2))
     plot_success_rates(df, ax)
-    paths.append(_save(fig, directory / "success_rate.png"))
+    paths.append(_save(fig, directory / "success_rate.png", tight=True))
 
     panels = [("min_clearance", "min clearance [m]", False),
               ("max_object_path_error", "max object path error [m]", False),
@@ -666,14 +666,15 @@ def _figures(df: pd.DataFrame, directory: Path) -> list[Path]:
         fig.legend(handles, labels, loc="upper center", ncol=min(7, len(labels)), fontsize=8,
                    bbox_to_anchor=(0.5, 1.0))
     fig.suptitle("Success against obstacle size and distance (quantile bins)", y=1.04)
-    paths.append(_save(fig, directory / "success_vs_obstacle.png"))
+    paths.append(_save(fig, directory / "success_vs_obstacle.png", tight=True))
     return paths
 
 
-def _save(fig: Any, path: Path) -> Path:
+def _save(fig: Any, path: Path, tight: bool = False) -> Path:
+    """Save and close; ``tight`` for figures with artists outside the axes (a second draw)."""
     import matplotlib.pyplot as plt
 
     fig.tight_layout()
-    fig.savefig(path, dpi=110, bbox_inches="tight")
+    fig.savefig(path, dpi=110, bbox_inches="tight" if tight else None)
     plt.close(fig)
     return path
