@@ -369,3 +369,17 @@ def test_simulator_minimum_mode_is_exact_with_a_mesh(team: Team) -> None:
             for mode in ("every_step", "minimum")]
     assert math.isfinite(runs[0].min_clearance)
     assert runs[1].min_clearance == pytest.approx(runs[0].min_clearance, abs=1e-12)
+
+
+def test_a_rotated_mesh_scenario_rotates_the_mesh() -> None:
+    pytest.importorskip("trimesh")
+    from npd_mpc.scenario import load_scenario, rotate_scenario
+
+    sc = load_scenario("mesh-rock")
+    angle = 0.7
+    rot = rotate_scenario(sc, angle)
+    a = sc.build_world().obstacles[0].vertices
+    b = rot.build_world().obstacles[0].vertices
+    c, s = math.cos(angle), math.sin(angle)
+    expected = np.column_stack([a[:, :2] @ np.array([[c, s], [-s, c]]), a[:, 2]])
+    np.testing.assert_allclose(b, expected, atol=1e-12)
