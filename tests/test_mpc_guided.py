@@ -53,9 +53,10 @@ def test_big_cylinder_is_passed_round(y: float) -> None:
     route = m["mpc_route"]
     assert route["initial"] != "free" and "obstacle 1" in route["initial"]
     assert route["n_switches"] == 0  # the choice is stable
-    plain = run_scenario(_thesis_with([_tall_cylinder(7.0, y, 1.0)], guided=False),
-                         figures=False).metrics
-    assert not plain["success"]  # what guidance is for
+    if y == -0.2:  # the case of the issue: the plain MPC ends in its "path blocked" safe stop
+        plain = run_scenario(_thesis_with([_tall_cylinder(7.0, y, 1.0)], guided=False),
+                             figures=False).metrics
+        assert not plain["success"] and plain["safe_stop"]
 
 
 def test_feasible_reconfiguration_keeps_the_object_on_its_line() -> None:

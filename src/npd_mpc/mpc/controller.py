@@ -244,8 +244,10 @@ class MpcController(Controller):
                          if route.kind == "line" and self._q0 is not None else None)
             kept.append(c)
         act = self.active
-        if act is not None and act.kind == "line" and act.label in old:
-            kept.append(old.pop(act.label))  # withdrawn, but kept while its MPC finds it usable
+        if act is not None and act.label in old and (act.kind == "line" or not plan.routes):
+            # withdrawn (the line's analytic test re-run mid-manoeuvre, or no route within the
+            # time left near the end), but kept while its own MPC finds it usable
+            kept.append(old.pop(act.label))
         kept.append(old.pop("free", None) or self._new_candidate("free", "free"))
         fresh = [c for c in kept if c.evaluations == 0]
         self.candidates = kept
