@@ -22,7 +22,7 @@ import pytest
 
 from npd_mpc.batch import (
     DB_NAME,
-    TIMING_COLUMNS,
+    BOOKKEEPING_COLUMNS,
     BatchConfig,
     BatchStore,
     execute_task,
@@ -85,7 +85,7 @@ def _stable(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """The rows without wall-clock timings (columns and metrics entries)."""
     out = []
     for r in rows:
-        r = {k: v for k, v in r.items() if k not in TIMING_COLUMNS}
+        r = {k: v for k, v in r.items() if k not in BOOKKEEPING_COLUMNS}
         r["metrics"] = {k: v for k, v in json.loads(r["metrics"]).items()
                         if "wall" not in k and "solve_time" not in k}
         out.append(r)
@@ -136,7 +136,8 @@ def test_failures_are_recorded_and_the_batch_goes_on(tmp_path: Path) -> None:
     assert rows[(1, "mpc")]["outcome"] == "ok"  # in flight with the crash, re-run alone: fine
     # --retry-failed runs the errors and timeouts again (and they fail again the same way)
     retry = run_batch(BatchConfig(**{**cfg.__dict__, "retry_failed": True, "workers": 0,
-                                     "strategies": ("auto", "potential")}), flaky_run)
+                                     "strategies": ("auto", "potential"), "extend": True}),
+                      flaky_run)
     assert retry.ran == 2 and retry.skipped == 2
 
 

@@ -52,3 +52,13 @@ class InfeasibleError(NpdMpcError, RuntimeError):
 
 class SolverError(NpdMpcError, RuntimeError):
     """A numerical solver failed in a way the caller asked to be told about."""
+
+
+class OutputError(NpdMpcError, OSError):
+    """An output file or folder cannot be written (a file in the way, read-only, disk full,
+    a name too long). The message is one line naming the path and how to fix it."""
+
+
+class BatchError(NpdMpcError, RuntimeError):
+    """A batch cannot start or go on: its folder is held by another batch, holds a different
+    batch, its store is not a batch store, or the worker pool broke. The message is one line."""

@@ -182,12 +182,15 @@ def generate_batch(families: str | Sequence[str], count: int, seed: int, *,
 
 
 def write_scenarios(scenarios: Iterable[GeneratedScenario], directory: str | Path) -> list[Path]:
-    """Write each scenario as ``<directory>/<scenario_id>.toml``; returns the paths."""
+    """Write each scenario as ``<directory>/<scenario_id>.toml`` (the id reduced to a safe file
+    name: nothing is written outside ``directory``); returns the paths."""
+    from .outputs import safe_file_name
+
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     paths = []
     for s in scenarios:
-        p = out / f"{s.scenario_id}.toml"
+        p = out / f"{safe_file_name(s.scenario_id, 'scenario id')}.toml"
         p.write_text(s.to_toml())
         paths.append(p)
     return paths

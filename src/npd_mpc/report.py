@@ -46,7 +46,7 @@ def load_runs(directory: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
     if not db.is_file():
         raise ConfigurationError(
             f"{directory}: no {DB_NAME} here; give the --out directory of an `npd-mpc batch` run")
-    with BatchStore(db) as store:
+    with BatchStore(db, read_only=True) as store:  # never writes (a foreign file stays as it is)
         rows = store.rows()
         meta = {k: json.loads(v) for k, v in store.conn.execute("SELECT key, value FROM meta")}
     if not rows:

@@ -2,12 +2,16 @@
 geometry layer's clearances, compute metrics and (with ``out_dir``) write the results.
 
 Without ``out_dir`` nothing is written and matplotlib is never imported, so batch evaluation can
-call :func:`run_scenario` many times cheaply.
+call :func:`run_scenario` many times cheaply. With ``out_dir``, the folder is created and checked to
+be writable *before* the simulation (:func:`npd_mpc.outputs.prepare_output_dir`), and a failure
+while writing is a one-line :class:`~npd_mpc.errors.OutputError`.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
+import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,9 +19,12 @@ from typing import Any
 
 from .errors import InfeasibleError
 from .metrics import run_metrics
+from .outputs import prepare_output_dir, writing
 from .scenario import Scenario
 from .simulate import SimulationResult, simulate
 from .strategies import build_controller
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -62,6 +69,7 @@ def run_scenario(scenario: Scenario, strategy: str | None = None, out_dir: str |
     """
     sc = scenario if strategy is None else scenario.with_strategy(strategy)
     kind = sc.strategy.kind
+    out = prepare_output_dir(out_dir) if out_dir is not None else None
     wall0 = time.perf_counter()
     team = sc.build_team()
     world = sc.build_world(team)
@@ -95,25 +103,42 @@ def run_scenario(scenario: Scenario, strategy: str | None = None, out_dir: str |
         metrics["feasibility"] = feasibility_test(sc, plan=plan).to_dict() if plan is not None \
             else {"feasible": False, "Tc": None, "robots": [], "reason": metrics["reason"]}
     outcome = RunOutcome(sc, kind, metrics, result)
-    if out_dir is not None:
-        out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "scenario.toml").write_text(sc.to_toml())
-        outcome.files["scenario"] = out / "scenario.toml"
-        if result is not None:
-            outcome.files["trajectory"] = result.to_csv(out / "trajectory.csv")
-            if figures:
-                from . import plots
-
-                world_for_plot = world
-                outcome.files["snapshots"] = plots.snapshots(result, sc, world_for_plot,
-                                                             out / "snapshots.png")
-                outcome.files["timeseries"] = plots.timeseries(result, sc, out / "timeseries.png",
-                                                             world_for_plot)
-                if animate:
-                    outcome.files["animation"] = plots.animate(result, sc, world_for_plot,
-                                                               out / "animation.gif")
-        path = out / "metrics.json"
-        path.write_text(json.dumps(metrics, indent=2) + "\n")
-        outcome.files["metrics"] = path
+    if out is not None:
+        with writing(out):
+            _write(outcome, world, out, figures=figures, animate=animate, progress=progress)
     return outcome
+
+
+def _write(outcome: RunOutcome, world: Any, out: Path, *, figures: bool, animate: bool,
+           progress: bool) -> None:
+    """The files of a run into ``out`` (an existing, writable folder)."""
+    sc, result = outcome.scenario, outcome.result
+    (out / "scenario.toml").write_text(sc.to_toml())
+    outcome.files["scenario"] = out / "scenario.toml"
+    if result is not None:
+        outcome.files["trajectory"] = result.to_csv(out / "trajectory.csv")
+        if figures:
+            from . import plots
+
+            outcome.files["snapshots"] = plots.snapshots(result, sc, world, out / "snapshots.png")
+            outcome.files["timeseries"] = plots.timeseries(result, sc, out / "timeseries.png",
+                                                           world)
+            if animate:
+                log.info("writing %s (about 0.1 s per frame)", out / "animation.gif")
+                extra = {"progress": progress} if accepts(plots.animate, "progress") else {}
+                outcome.files["animation"] = plots.animate(result, sc, world,
+                                                           out / "animation.gif", **extra)
+    path = out / "metrics.json"
+    path.write_text(json.dumps(outcome.metrics, indent=2) + "\n")
+    outcome.files["metrics"] = path
+    log.info("wrote %s to %s", ", ".join(p.name for p in outcome.files.values()), out)
+
+
+def accepts(fn: Any, keyword: str) -> bool:
+    """Whether ``fn`` takes the keyword argument ``keyword`` (for optional features of a callee,
+    such as a ``progress`` flag, that its version may not have yet)."""
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+    return keyword in params or any(p.kind is p.VAR_KEYWORD for p in params.values())

@@ -4,8 +4,10 @@ Each sub-command lives in its own module of this package and exposes
 ``add_parser(subparsers) -> None`` that registers it (with ``set_defaults(func=...)``); the
 function receives the parsed ``argparse.Namespace`` and returns the exit status.
 
-Every error the package raises on purpose (:class:`npd_mpc.errors.NpdMpcError`) is printed as one
-line ``npd-mpc: error: ...`` with exit status 2 — never a traceback for a user mistake.
+Every sub-command also takes ``-q/--quiet``, ``-v/--verbose`` and ``--no-progress``
+(:mod:`.common`). Every error the package raises on purpose (:class:`npd_mpc.errors.NpdMpcError`)
+and every ``OSError`` (a disk that is full or read-only, a path that cannot be made) is printed as
+one line ``npd-mpc: error: ...`` with exit status 2 — never a traceback for a user mistake.
 """
 
 from __future__ import annotations
@@ -16,6 +18,8 @@ import sys
 from collections.abc import Sequence
 
 from ..errors import NpdMpcError
+from ..outputs import short_path
+from .common import add_common_options, configure
 
 #: Sub-command modules, in the order ``npd-mpc --help`` lists them.
 COMMAND_MODULES = ("run", "feasibility", "plan", "batch", "report", "scenarios")
@@ -40,6 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
                 continue  # not built yet
             raise
         mod.add_parser(sub)
+    for command in sub.choices.values():
+        add_common_options(command)
     return parser
 
 
@@ -50,14 +56,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    configure(args)
     try:
         return int(args.func(args) or 0)
     except NpdMpcError as e:
-        print(f"npd-mpc: error: {e}", file=sys.stderr)
+        print(f"npd-mpc: error: {_one_line(e)}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the environment, not the code: full or read-only disk, missing path
+        where = f"{short_path(e.filename)}: " if e.filename else ""
+        print(f"npd-mpc: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("npd-mpc: interrupted", file=sys.stderr)
         return 130
+
+
+def _one_line(e: BaseException) -> str:
+    return " ".join(str(e).split("\n"))
 
 
 if __name__ == "__main__":  # pragma: no cover

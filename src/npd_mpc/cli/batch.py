@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigurationError
+from .common import echo
 
 
 def add_parser(subparsers: Any) -> None:
@@ -20,7 +21,10 @@ def add_parser(subparsers: Any) -> None:
         help="run strategies on seeded scenario families (local workers or a Dask cluster)",
         description="Generate COUNT scenarios (dealt round-robin over the families), run every "
         "strategy on each and store one row per (scenario, strategy) in OUT/batch.sqlite. "
-        "Started again with the same arguments, a batch skips the runs already stored.",
+        "Started again with the same arguments, a batch skips the runs already stored; with other "
+        "arguments it refuses, unless --extend adds scenarios or strategies. One batch at a time "
+        "per folder (OUT/batch.lock). Exit status: 0 done, 2 bad input or the batch could not "
+        "go on (one line on stderr; the runs stored so far are kept).",
     )
     p.add_argument("--family", default="all",
                    help=f"all, or a comma list of: {', '.join(FAMILIES)} (default: all)")
@@ -34,15 +38,19 @@ def add_parser(subparsers: Any) -> None:
                    help="run on the Dask cluster at ADDRESS (e.g. tcp://127.0.0.1:8786) instead")
     p.add_argument("--out", type=Path, default=None, help="output directory (batch.sqlite)")
     p.add_argument("--time-limit", type=float, default=DEFAULT_TIME_LIMIT,
-                   help="per-run wall-time limit [s] (default: %(default)s)")
+                   help="per-run wall-time limit [s] (default: %(default)s); local workers stuck "
+                   "in a solver call are killed shortly after it")
     p.add_argument("--duration", type=float, default=None,
                    help="override every scenario's simulated duration [s]")
     p.add_argument("--retry-failed", action="store_true",
                    help="run again the runs stored as error or timeout")
+    p.add_argument("--extend", action="store_true",
+                   help="add scenarios (a larger --count) or strategies to the batch in OUT "
+                   "(same --family, --seed, --duration, --time-limit); recorded as a new part "
+                   "of the batch")
     p.add_argument("--write-scenarios", type=Path, metavar="DIR", default=None,
                    help="write the generated scenarios as TOML files into DIR (and run only if "
                    "--out is also given)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
@@ -50,13 +58,15 @@ def run(args: argparse.Namespace) -> int:
     """Handler of ``npd-mpc batch``."""
     from ..batch import BatchConfig, run_batch
     from ..families import generate_batch, write_scenarios
+    from ..outputs import prepare_output_dir
 
     if args.write_scenarios is not None:
         if args.count < 1:
             raise ConfigurationError(f"--count must be >= 1 scenario, got {args.count}")
         scenarios = generate_batch(args.family, args.count, args.seed, duration=args.duration)
-        paths = write_scenarios(scenarios, args.write_scenarios)
-        print(f"wrote {len(paths)} scenario files to {args.write_scenarios}")
+        folder = prepare_output_dir(args.write_scenarios, "--write-scenarios DIR")
+        paths = write_scenarios(scenarios, folder)
+        echo(args, f"wrote {len(paths)} scenario files to {folder}")
         if args.out is None:
             return 0
     if args.out is None:
@@ -65,11 +75,10 @@ def run(args: argparse.Namespace) -> int:
         families=args.family, count=args.count, seed=args.seed, strategies=args.strategies,
         out=args.out, workers=(os.cpu_count() or 1) if args.workers is None else args.workers,
         scheduler=args.scheduler, time_limit=args.time_limit, duration=args.duration,
-        retry_failed=args.retry_failed, progress=not args.no_progress,
+        retry_failed=args.retry_failed, progress=args.progress, extend=args.extend,
     )
     s = run_batch(cfg)
     counts = ", ".join(f"{k}: {v}" for k, v in sorted(s.counts.items()))
-    print(f"{s.ran} runs now, {s.skipped} already stored, {s.total} in the batch "
-          f"({counts}); {s.wall_time:.1f} s -> {s.db}")
-    print(f"summarise with: npd-mpc report {cfg.out}")
+    echo(args, f"{s.ran} runs now, {s.skipped} already stored, {s.total} in the batch "
+         f"({counts}); {s.wall_time:.1f} s -> {s.db}", f"summarise with: npd-mpc report {cfg.out}")
     return 0

@@ -9,7 +9,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     """Register ``scenarios``."""
     p = subparsers.add_parser("scenarios", help="list the built-in scenarios",
                               description="List the scenarios shipped with the package.")
-    p.add_argument("--show", metavar="NAME", help="print the TOML of one built-in scenario")
+    p.add_argument("--show", metavar="NAME",
+                   help="print one scenario (built-in name or file) as TOML, every field with "
+                   "its value (defaults included) and a comment saying what it is")
     p.set_defaults(func=main)
 
 
@@ -18,7 +20,7 @@ def main(args: argparse.Namespace) -> int:
     from ..scenario import list_builtin_scenarios, load_scenario
 
     if args.show:
-        print(load_scenario(args.show).to_toml(), end="")
+        print(load_scenario(args.show).to_toml(comments=True), end="")
         return 0
     names = list_builtin_scenarios()
     width = max((len(n) for n in names), default=4)

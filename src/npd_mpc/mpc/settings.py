@@ -8,12 +8,14 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
+
+from ..validated import ValidatedModel
 
 __all__ = ["MpcSettings"]
 
 
-class MpcSettings(BaseModel):
+class MpcSettings(ValidatedModel):
     """Horizon, cost weights, limits and solver options of the MPC over the locked modes."""
 
     model_config = ConfigDict(extra="forbid")

@@ -11,13 +11,15 @@ loads back to an equal scenario.
 from __future__ import annotations
 
 import difflib
-import math
 import sys
+import textwrap
+from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from pydantic import ValidationError
+import tomlkit
+from pydantic import BaseModel, ValidationError
 
 from ..errors import ConfigurationError, GeometryError, ScenarioError
 from .schema import (
@@ -42,47 +44,65 @@ __all__ = ["dump_toml", "list_builtin_scenarios", "load_scenario", "scenario_fro
 
 
 # ---------------------------------------------------------------------------------- TOML writer
-def _toml_key(k: str) -> str:
-    return k if k.replace("_", "").replace("-", "").isalnum() else '"' + k + '"'
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n") + '"'
+def _plain(v: Any) -> Any:
+    """numpy scalars and arrays -> Python numbers and lists; tuples -> lists."""
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+        return [_plain(x) for x in v]
+    if hasattr(v, "tolist"):
+        return _plain(v.tolist())
+    return v
 
 
 def _is_table_list(v: Any) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+    return isinstance(v, list) and bool(v) and all(isinstance(x, Mapping) for x in v)
 
 
-def dump_toml(data: dict[str, Any], prefix: str = "") -> str:
-    """Minimal TOML writer for nested dicts of scalars, arrays, tables and arrays of tables."""
-    lines: list[str] = []
+def _comment(container: Any, model: Any, key: str) -> None:
+    """A comment line (wrapped) with the description of field ``key`` of ``model``."""
+    field = type(model).model_fields.get(key) if isinstance(model, BaseModel) else None
+    if field is not None and field.description:
+        for line in textwrap.wrap(field.description, 96):
+            container.add(tomlkit.comment(line))
+
+
+def _fill(container: Any, data: Mapping[str, Any], model: Any) -> None:
+    tables = []
     for k, v in data.items():
-        if v is None or isinstance(v, dict) or _is_table_list(v):
+        if v is None:
             continue
-        lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
-    for k, v in data.items():
-        key = f"{prefix}.{_toml_key(k)}" if prefix else _toml_key(k)
-        if isinstance(v, dict):
-            lines += ["", f"[{key}]", dump_toml(v, key).rstrip("\n")]
-        elif _is_table_list(v):
-            for item in v:
-                lines += ["", f"[[{key}]]", dump_toml(item, key).rstrip("\n")]
-    return "\n".join(x for x in lines if x is not None).strip("\n") + "\n"
+        if isinstance(v, Mapping) or _is_table_list(v):
+            tables.append((k, v))
+            continue
+        _comment(container, model, k)
+        container.add(k, v)
+    for k, v in tables:
+        sub = getattr(model, k, None) if isinstance(model, BaseModel) else None
+        if isinstance(v, Mapping):
+            table = tomlkit.table()
+            _comment(table, model, k)
+            _fill(table, v, sub)
+            container.add(k, table)
+        else:
+            aot = tomlkit.aot()
+            for i, item in enumerate(v):
+                table = tomlkit.table()
+                if i == 0:
+                    _comment(table, model, k)
+                _fill(table, item, sub[i] if isinstance(sub, list) and i < len(sub) else None)
+                aot.append(table)
+            container.add(k, aot)
+
+
+def dump_toml(data: Mapping[str, Any], model: BaseModel | None = None) -> str:
+    """TOML text of ``data`` (nested mappings of numbers, strings, booleans, arrays, tables and
+    arrays of tables; ``None`` values are left out), written by tomlkit; floats keep every digit,
+    so the text reads back to equal values. With ``model`` (the pydantic model that ``data`` was
+    dumped from), every field is preceded by a comment with its description."""
+    doc = tomlkit.document()
+    _fill(doc, _plain(data), model)
+    return tomlkit.dumps(doc)
 
 
 def _strategy_from_dict(data: dict[str, Any], source: str) -> Any:
@@ -149,6 +169,21 @@ def _model_at(loc: tuple[Any, ...], data: Any) -> Any:
 
 
 
+def _shown(value: Any) -> str:
+    """A value as a message shows it: numbers as numbers (``8``, ``1e+300``, never
+    ``np.float64(8.0)``), short strings and lists as written, long ones left out."""
+    v = _plain(value)
+    if isinstance(v, bool):
+        text = "true" if v else "false"
+    elif isinstance(v, float):
+        text = format(v, ".6g")
+    elif isinstance(v, (list, dict)):
+        text = str(v)
+    else:
+        text = repr(v)
+    return text if len(text) < 60 else ""
+
+
 def _describe(err: Any, data: Any) -> str:
     """One human sentence for one pydantic error."""
     typ, loc, msg = err["type"], tuple(err["loc"]), err["msg"]
@@ -178,7 +213,7 @@ def _describe(err: Any, data: Any) -> str:
     if msg.startswith("@"):  # a model validator naming its field
         field, msg = msg[1:].split(": ", 1)
         path = f"{path}.{field}" if path else field
-    shown = repr(inp) if not isinstance(inp, (dict, list)) or len(repr(inp)) < 60 else ""
+    shown = _shown(inp)
     got = f", got {shown}" if shown and typ not in ("value_error",) else ""
     return f"{path or '(top level)'}: {msg[0].lower() + msg[1:]}{got}"
 

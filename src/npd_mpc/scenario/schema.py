@@ -10,13 +10,16 @@ tables ``[team]`` (:class:`TeamSpec`), ``[command]`` (:class:`CommandSpec`), ``[
 from __future__ import annotations
 
 import math
+import os
+import unicodedata
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, TypeAdapter, model_validator
+from pydantic import AfterValidator, Field, TypeAdapter, field_validator, model_validator
 
 from ..mpc.settings import MpcSettings
 from ..team import FloatArray, Team
+from ..validated import ValidatedModel
 
 if TYPE_CHECKING:  # pragma: no cover
     from ..geometry import TeamGeometry, World
@@ -41,9 +44,23 @@ __all__ = [
 
 
 # ---------------------------------------------------------------------------------- field types
+#: Largest magnitude of any number of a scenario's own tables (lengths and positions [m],
+#: velocities [m/s], angles [rad], times [s], gains): beyond it squares and products lose meaning
+#: long before they overflow.
+MAX_MAGNITUDE = 1e6
+#: Default bound on the plant steps of one run (``duration / dt``); the environment variable
+#: ``NPD_MPC_MAX_STEPS`` changes it.
+MAX_PLANT_STEPS = 2_000_000
+#: Default bound [MB] on the memory a run's recorded trajectory takes (every plant step holds
+#: about 6N + 3 numbers); the environment variable ``NPD_MPC_MAX_MEMORY_MB`` changes it.
+MAX_TRAJECTORY_MB = 2048
+
+
 def _finite(v: float) -> float:
     if not math.isfinite(v):
         raise ValueError(f"expected a finite number, got {v}")
+    if abs(v) > MAX_MAGNITUDE:
+        raise ValueError(f"expected a number of magnitude at most {MAX_MAGNITUDE:g}, got {v:g}")
     return v
 
 
@@ -57,8 +74,8 @@ def _row(n: int, what: str) -> Any:
 
 
 Finite = Annotated[float, AfterValidator(_finite)]
-Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0.0, le=MAX_MAGNITUDE, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0.0, le=MAX_MAGNITUDE, allow_inf_nan=False)]
 Vec2 = Annotated[list[Finite], _row(2, "(x, y)")]
 Size2 = Annotated[list[Positive], _row(2, "(length, width) > 0")]
 Q0Row = Annotated[list[Finite], _row(5, "[x, y, phi, alpha, beta] (m, m, rad, rad, rad)")]
@@ -69,20 +86,58 @@ def _pair(v: list[float]) -> tuple[float, float]:
     return (float(v[0]), float(v[1]))
 
 
-class _Spec(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+def _limit(env: str, default: float) -> float:
+    raw = os.environ.get(env)
+    if raw is None:
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        value = float("nan")
+    if not value > 0:
+        raise ValueError(f"the environment variable {env}={raw!r} must be a number > 0")
+    return value
+
+
+def _step_limits(duration: float, dt: float, n_robots: int) -> None:
+    """Refuse a run whose plant steps or recorded trajectory would exceed the limits."""
+    steps = duration / dt
+    max_steps = _limit("NPD_MPC_MAX_STEPS", MAX_PLANT_STEPS)
+    if steps > max_steps:
+        raise ValueError(
+            f"@dt: duration / dt = {steps:.3g} plant steps, more than the limit of {max_steps:.0f} "
+            "(NPD_MPC_MAX_STEPS); raise dt, shorten duration, or set the environment variable "
+            "NPD_MPC_MAX_STEPS to a larger number")
+    mb = steps * (6 * n_robots + 3) * 8 / 1e6
+    max_mb = _limit("NPD_MPC_MAX_MEMORY_MB", MAX_TRAJECTORY_MB)
+    if mb > max_mb:
+        raise ValueError(
+            f"@dt: the trajectory of {steps:.3g} plant steps of {n_robots} robots would take "
+            f"about {mb:.0f} MB, more than the limit of {max_mb:.0f} MB (NPD_MPC_MAX_MEMORY_MB); "
+            "raise dt, shorten duration, or set the environment variable NPD_MPC_MAX_MEMORY_MB")
+
+
+class _Spec(ValidatedModel):
+    pass
+
+
+def _d(text: str, default: Any = ...) -> Any:
+    """A field with a description (shown as a comment by ``npd-mpc scenarios --show``)."""
+    return Field(default, description=text)
 
 
 # ---------------------------------------------------------------------------------- team
 class RobotSpec(_Spec):
     """Per-robot geometry override (entries of ``team.robots``); unset fields take the team's."""
 
-    platform_shape: Literal["cylinder", "box"] | None = None
-    platform_radius: Positive | None = None  # [m]
-    platform_size: Size2 | None = None  # [m] (length along the heading, width)
-    platform_height: Positive | None = None  # [m]
-    arm_height: Positive | None = None  # [m] height of the arm links' axis
-    link_radius: Positive | None = None  # [m]
+    platform_shape: Literal["cylinder", "box"] | None = _d(
+        "Platform shape of this robot: 'cylinder' or 'box'.", None)
+    platform_radius: Positive | None = _d("Platform radius [m] (cylinder platforms).", None)
+    platform_size: Size2 | None = _d(
+        "Platform (length along the heading, width) [m] (box platforms).", None)
+    platform_height: Positive | None = _d("Platform height [m].", None)
+    arm_height: Positive | None = _d("Height of the arm links' axis [m].", None)
+    link_radius: Positive | None = _d("Radius of the arm links [m].", None)
 
 
 class TeamSpec(_Spec):
@@ -93,21 +148,27 @@ class TeamSpec(_Spec):
     ``robots`` (a list of N :class:`RobotSpec`) overrides them per robot.
     """
 
-    link_lengths: Annotated[list[LinkPair], Field(min_length=2)]  # [m]
-    q0: list[Q0Row]
-    platform_shape: Literal["cylinder", "box"] = "cylinder"
-    platform_radius: Positive = 0.35  # [m]
-    platform_size: Size2 = [0.7, 0.5]  # [m] box platforms only
-    platform_height: Positive = 0.3  # [m]
-    arm_height: Positive = 0.6  # [m]
-    link_radius: Positive = 0.05  # [m]
-    object_shape: Literal["cylinder", "box", "none"] = "cylinder"
-    object_radius: Positive = 0.45  # [m]
-    object_size: Size2 = [0.9, 0.9]  # [m] box objects only
-    object_bottom: NonNegative = 0.5  # [m]
-    object_top: Positive = 0.8  # [m]
-    grasp_gain: NonNegative = 0.0  # grasp-shape control gain k (0: off)
-    robots: list[RobotSpec] | None = None
+    link_lengths: Annotated[list[LinkPair], Field(min_length=2)] = _d(
+        "One [l1, l2] pair of arm link lengths [m] per robot (N >= 2 robots).")
+    q0: list[Q0Row] = _d(
+        "Initial configuration, one [x, y, phi, alpha, beta] row per robot [m, m, rad, rad, rad].")
+    platform_shape: Literal["cylinder", "box"] = _d(
+        "Platform shape: 'cylinder' or 'box'.", "cylinder")
+    platform_radius: Positive = _d("Platform radius [m] (cylinder platforms).", 0.35)
+    platform_size: Size2 = _d(
+        "Platform (length along the heading, width) [m] (box platforms only).", [0.7, 0.5])
+    platform_height: Positive = _d("Platform height [m].", 0.3)
+    arm_height: Positive = _d("Height of the arm links' axis [m].", 0.6)
+    link_radius: Positive = _d("Radius of the arm links [m].", 0.05)
+    object_shape: Literal["cylinder", "box", "none"] = _d(
+        "Shape of the carried object: 'cylinder', 'box' or 'none'.", "cylinder")
+    object_radius: Positive = _d("Object radius [m] (cylinder objects).", 0.45)
+    object_size: Size2 = _d("Object (length, width) [m] (box objects only).", [0.9, 0.9])
+    object_bottom: NonNegative = _d("Height of the object's underside [m].", 0.5)
+    object_top: Positive = _d("Height of the object's top [m] (above object_bottom).", 0.8)
+    grasp_gain: NonNegative = _d("Grasp-shape control gain k [1/s] (0: off).", 0.0)
+    robots: list[RobotSpec] | None = _d(
+        "Per-robot geometry overrides ([[team.robots]] tables, one per robot).", None)
 
     @model_validator(mode="after")
     def _consistent(self) -> TeamSpec:
@@ -121,8 +182,8 @@ class TeamSpec(_Spec):
             raise ValueError(f"@robots: {len(self.robots)} entries; expected one per robot ({n})")
         if self.object_top <= self.object_bottom:
             raise ValueError(
-                f"@object_top: {self.object_top} m must be above object_bottom "
-                f"({self.object_bottom} m)"
+                f"@object_top: {self.object_top:g} m must be above object_bottom "
+                f"({self.object_bottom:g} m)"
             )
         return self
 
@@ -132,9 +193,9 @@ class CommandSpec(_Spec):
     """The commanded object motion: constant ``velocity`` [m/s] (non-zero), and optionally a
     ``goal`` [m] or ``waypoints`` [m] (used by the MPC; the analytic strategies ignore them)."""
 
-    velocity: Vec2
-    goal: Vec2 | None = None
-    waypoints: list[Vec2] | None = None
+    velocity: Vec2 = _d("Commanded object velocity (u_x, u_y) [m/s], non-zero.")
+    goal: Vec2 | None = _d("Goal of the object centre (x, y) [m] (MPC only).", None)
+    waypoints: list[Vec2] | None = _d("Waypoints of the object centre [m] (MPC only).", None)
 
     @model_validator(mode="after")
     def _nonzero(self) -> CommandSpec:
@@ -145,33 +206,34 @@ class CommandSpec(_Spec):
 
 # ---------------------------------------------------------------------------------- obstacles
 class _ObstacleBase(_Spec):
-    height: Positive  # [m] vertical extent, from ``bottom``
-    velocity: Vec2 = [0.0, 0.0]  # [m/s] constant drift
-    bottom: NonNegative = 0.0  # [m]
+    height: Positive = _d("Vertical extent [m], from bottom (low obstacles only hit platforms).")
+    velocity: Vec2 = _d("Constant drift velocity (vx, vy) [m/s].", [0.0, 0.0])
+    bottom: NonNegative = _d("Height of the obstacle's underside [m].", 0.0)
 
 
 class CylinderSpec(_ObstacleBase):
     """A vertical cylinder: ``center`` [m], ``radius`` [m]."""
 
-    shape: Literal["cylinder"]
-    center: Vec2
-    radius: Positive
+    shape: Literal["cylinder"] = _d("Obstacle shape: 'cylinder', 'box' or 'polygon'.")
+    center: Vec2 = _d("Centre (x, y) at t = 0 [m].")
+    radius: Positive = _d("Radius [m].")
 
 
 class BoxSpec(_ObstacleBase):
     """A box: ``center`` [m], ``size`` = (length, width) [m], ``yaw`` [rad]."""
 
-    shape: Literal["box"]
-    center: Vec2
-    size: Size2
-    yaw: Finite = 0.0
+    shape: Literal["box"] = _d("Obstacle shape: 'cylinder', 'box' or 'polygon'.")
+    center: Vec2 = _d("Centre (x, y) at t = 0 [m].")
+    size: Size2 = _d("(length, width) [m].")
+    yaw: Finite = _d("Rotation of the length axis from the x axis [rad].", 0.0)
 
 
 class PolygonSpec(_ObstacleBase):
     """An extruded convex polygon with counter-clockwise or clockwise ``vertices`` [m]."""
 
-    shape: Literal["polygon"]
-    vertices: Annotated[list[Vec2], Field(min_length=3)]
+    shape: Literal["polygon"] = _d("Obstacle shape: 'cylinder', 'box' or 'polygon'.")
+    vertices: Annotated[list[Vec2], Field(min_length=3)] = _d(
+        "Vertices (x, y) of a convex polygon at t = 0 [m], in either order.")
 
 
 ObstacleSpec = Annotated[CylinderSpec | BoxSpec | PolygonSpec, Field(discriminator="shape")]
@@ -185,42 +247,45 @@ class PotentialSettings(_Spec):
     ``gain * (influence - d)^2 / (d - margin)`` for clearance d < influence, 0 beyond.
     """
 
-    kind: Literal["potential"] = "potential"
-    margin: NonNegative = 0.05  # [m] clearance that psi keeps (psi -> inf as d -> margin)
-    influence: Positive = 1.0  # [m] clearance beyond which an obstacle has no effect
-    gain: Positive = 1.0  # [m/s] scale of psi
-    max_push: Positive = 3.0  # [-] |dpsi/dp_c| is capped at max_push * |u| (>= 1 keeps the bound)
+    kind: Literal["potential"] = _d("Strategy kind.", "potential")
+    margin: NonNegative = _d("Clearance psi keeps [m] (psi -> inf as d -> margin).", 0.05)
+    influence: Positive = _d("Clearance beyond which an obstacle has no effect [m].", 1.0)
+    gain: Positive = _d("Scale of psi [m/s].", 1.0)
+    max_push: Positive = _d(
+        "|dpsi/dp_c| is capped at max_push * |u| [-] (>= 1 keeps the bound).", 3.0)
 
 
 class OffsetSettings(_Spec):
     """Whole-formation lateral offset: u = (v, -k (y_c - y_c^d)) in the travel frame."""
 
-    kind: Literal["offset"] = "offset"
-    margin: NonNegative = 0.05  # [m] clearance the offset path keeps from every obstacle
-    k: Positive = 1.0  # [1/s] lateral gain
-    side: Literal["auto", "left", "right"] = "auto"  # auto: the smaller offset
-    max_offset: Positive = 10.0  # [m] largest lateral offset searched
+    kind: Literal["offset"] = _d("Strategy kind.", "offset")
+    margin: NonNegative = _d("Clearance the offset path keeps from every obstacle [m].", 0.05)
+    k: Positive = _d("Lateral gain [1/s].", 1.0)
+    side: Literal["auto", "left", "right"] = _d(
+        "Side to pass on: 'left', 'right' or 'auto' (the smaller offset).", "auto")
+    max_offset: Positive = _d("Largest lateral offset searched [m].", 10.0)
 
 
 class ReconfigurationSettings(_Spec):
     """Internal reconfiguration (thesis 4.1.2, DESIGN.md §4.3)."""
 
-    kind: Literal["reconfiguration"] = "reconfiguration"
-    gamma: Positive = 2.0  # [1/(m s)] gain of u^r_i = gamma (Y_i - Y_i^d)
-    eps1: Positive = 1e-3  # [m] u^r_i is switched off when |Y_i - Y_i^d| <= eps1
-    eps2: Positive = 1e-2  # [rad] phi_i counts as settled when |phi_i - theta| <= eps2
-    mu: Positive = 0.3  # [m] every target keeps X_i^d >= mu
-    margin: NonNegative = 0.05  # [m] clearance the reconfigured formation keeps
+    kind: Literal["reconfiguration"] = _d("Strategy kind.", "reconfiguration")
+    gamma: Positive = _d("Gain of u^r_i = gamma (Y_i - Y_i^d) [1/(m s)].", 2.0)
+    eps1: Positive = _d("u^r_i is switched off when |Y_i - Y_i^d| <= eps1 [m].", 1e-3)
+    eps2: Positive = _d("phi_i counts as settled when |phi_i - theta| <= eps2 [rad].", 1e-2)
+    mu: Positive = _d("Every target keeps X_i^d >= mu [m].", 0.3)
+    margin: NonNegative = _d("Clearance the reconfigured formation keeps [m].", 0.05)
 
 
 class AutoSettings(ReconfigurationSettings):
     """Feasibility test first: reconfigure if feasible, else go round as a whole."""
 
-    kind: Literal["auto"] = "auto"  # type: ignore[assignment]
-    fallback: Literal["offset", "potential"] = "offset"
-    k: Positive = 1.0  # [1/s] offset gain (fallback offset)
-    influence: Positive = 1.0  # [m] potential influence (fallback potential)
-    gain: Positive = 1.0  # [m/s] potential gain (fallback potential)
+    kind: Literal["auto"] = _d("Strategy kind.", "auto")  # type: ignore[assignment]
+    fallback: Literal["offset", "potential"] = _d(
+        "Whole-formation strategy used when reconfiguration is infeasible.", "offset")
+    k: Positive = _d("Offset lateral gain [1/s] (fallback offset).", 1.0)
+    influence: Positive = _d("Potential influence [m] (fallback potential).", 1.0)
+    gain: Positive = _d("Potential gain [m/s] (fallback potential).", 1.0)
 
 
 StrategySpec = Annotated[
@@ -240,21 +305,32 @@ STRATEGY_KINDS: tuple[str, ...] = (
 class Scenario(_Spec):
     """A complete scenario (see the module docstring)."""
 
-    name: Annotated[str, Field(min_length=1)]
-    duration: Positive  # [s]
-    dt: Positive = 0.01  # [s] plant integration step
-    control_period: Positive = 0.05  # [s]
-    team: TeamSpec
-    command: CommandSpec
-    obstacles: list[ObstacleSpec] = []
-    strategy: StrategySpec = Field(default_factory=ReconfigurationSettings)
+    name: Annotated[str, Field(min_length=1)] = _d(
+        "Scenario name (default output folders are named after it).")
+    duration: Positive = _d("Simulated time [s].")
+    dt: Positive = _d("Plant RK4 integration step [s].", 0.01)
+    control_period: Positive = _d("Period of the controller [s] (a multiple of dt).", 0.05)
+    team: TeamSpec = _d("The robots, their initial configuration and geometry.")
+    command: CommandSpec = _d("The commanded object motion.")
+    obstacles: list[ObstacleSpec] = _d("Obstacles ([[obstacles]] tables, any number).", [])
+    strategy: StrategySpec = Field(default_factory=ReconfigurationSettings,
+                                   description="The avoidance strategy and its parameters.")
+
+    @field_validator("name")
+    @classmethod
+    def _printable(cls, v: str) -> str:
+        bad = [c for c in v if unicodedata.category(c) in ("Cc", "Cf", "Zl", "Zp")]
+        if bad:
+            raise ValueError(f"must not contain control characters (found {bad[0]!r})")
+        return v
 
     @model_validator(mode="after")
     def _periods(self) -> Scenario:
         if self.control_period < self.dt:
             raise ValueError(
-                f"@control_period: {self.control_period} s must be >= dt ({self.dt} s)"
+                f"@control_period: {self.control_period:g} s must be >= dt ({self.dt:g} s)"
             )
+        _step_limits(self.duration, self.dt, len(self.team.link_lengths))
         return self
 
     # ---------------------------------------------------------------- helpers
@@ -343,11 +419,13 @@ class Scenario(_Spec):
         data["kind"] = kind
         return self.model_copy(update={"strategy": _strategy_from_dict(data, f"--strategy {kind}")})
 
-    def to_toml(self) -> str:
-        """The scenario as TOML text that :func:`load_scenario` reads back to an equal scenario."""
+    def to_toml(self, comments: bool = False) -> str:
+        """The scenario as TOML text that :func:`load_scenario` reads back to an equal scenario;
+        with ``comments``, every field is preceded by a comment with its description."""
         from .io import dump_toml
 
-        return dump_toml(self.model_dump(mode="json", exclude_none=True))
+        return dump_toml(self.model_dump(mode="json", exclude_none=True),
+                         self if comments else None)
 
 
 
