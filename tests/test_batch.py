@@ -21,8 +21,8 @@ from typing import Any
 import pytest
 
 from npd_mpc.batch import (
-    DB_NAME,
     BOOKKEEPING_COLUMNS,
+    DB_NAME,
     BatchConfig,
     BatchStore,
     execute_task,

@@ -208,3 +208,55 @@ def test_every_feature_round_trips_through_toml(tmp_path: Path) -> None:
                                [10 * math.cos(0.5), 10 * math.sin(0.5)], atol=1e-12)
     np.testing.assert_allclose(rot.obstacles[0].velocity,
                                [0.2 * math.sin(0.5), -0.2 * math.cos(0.5)], atol=1e-12)
+
+
+def test_every_settings_update_is_validated() -> None:
+    """pydantic's model_copy(update=...) and assignment skip validation; ours do not."""
+    from pydantic import ValidationError
+
+    sc = load_scenario("thesis-reconfiguration")
+    mpc = sc.with_strategy("mpc").strategy
+    for bad in ({"horizon": -5}, {"horizon": True}, {"step": float("nan")}, {"horizn": 5}):
+        with pytest.raises(ValidationError):
+            mpc.model_copy(update=bad)
+    with pytest.raises(ValidationError):
+        mpc.horizon = -5
+    with pytest.raises(ValidationError):
+        sc.model_copy(update={"strategy": {"kind": "mpc", "horizon": -5}})
+    with pytest.raises(ValidationError):
+        sc.model_copy(update={"duration": True})
+    assert sc.model_copy(update={"strategy": sc.strategy}) == sc  # a valid update passes
+    ok = mpc.model_copy(update={"horizon": 7})
+    assert ok.horizon == 7 and ok.step == mpc.step and "horizon" in ok.model_fields_set
+    assert sc.model_copy(update={"duration": 3}).duration == 3.0  # integers are numbers
+
+
+def test_step_and_memory_limits_can_be_changed(monkeypatch: pytest.MonkeyPatch) -> None:
+    data = _minimal("potential")
+    data.update(duration=100.0, dt=1e-4, control_period=1e-3)  # 1e6 plant steps
+    assert Scenario.model_validate(data).dt == 1e-4
+    monkeypatch.setenv("NPD_MPC_MAX_STEPS", "1e5")
+    with pytest.raises(ValueError, match=r"1e\+06 plant steps, more than the limit of 100000"):
+        Scenario.model_validate(data)
+    monkeypatch.setenv("NPD_MPC_MAX_STEPS", "1e7")
+    monkeypatch.setenv("NPD_MPC_MAX_MEMORY_MB", "50")
+    with pytest.raises(ValueError, match=r"about 120 MB, more than the limit of 50 MB"):
+        Scenario.model_validate(data)  # (6 N + 3) * 8 bytes * 1e6 steps, N = 2
+    monkeypatch.setenv("NPD_MPC_MAX_MEMORY_MB", "-1")
+    with pytest.raises(ValueError, match="NPD_MPC_MAX_MEMORY_MB='-1' must be a number > 0"):
+        Scenario.model_validate(data)
+
+
+def test_numbers_in_messages_are_numbers() -> None:
+    from npd_mpc.scenario import scenario_from_dict
+
+    data = _minimal("potential")
+    data["duration"] = np.float64(-8.0)
+    data["team"]["link_lengths"][0] = [np.float64(2e7), 0.8]
+    with pytest.raises(ScenarioError) as e:
+        scenario_from_dict(data, "gen")
+    msg = str(e.value)
+    assert "np.float64" not in msg and "got -8" in msg and "2e+07" not in msg
+    data["duration"] = 1.0
+    with pytest.raises(ScenarioError, match=r"link_lengths\[0\]\[0\].*got 2e\+07$"):
+        scenario_from_dict(data, "gen")

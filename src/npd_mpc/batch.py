@@ -81,7 +81,7 @@ DEFAULT_STRATEGIES = ("auto", "potential", "offset", "reconfiguration", "mpc-osq
 DEFAULT_TIME_LIMIT = 300.0  # [s]
 #: A local worker still in a run this long after the run's limit [s] (at least; 10 % of the limit
 #: for long limits) is killed: the run is stuck in a C call the watchdog cannot interrupt.
-HARD_LIMIT_GRACE = 1.0  # [s]
+HARD_LIMIT_GRACE = 2.0  # [s]
 DB_NAME = "batch.sqlite"
 LOCK_NAME = "batch.lock"
 #: Simulation statuses that count as a diverged run.
@@ -312,6 +312,8 @@ def _worker_init(parent_pid: int, run_fn: RunFunction) -> None:
     watch_parent(parent_pid)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _single_threaded()
+    from . import scenario  # noqa: F401  (each run validates its scenario first)
+
     if run_fn is default_run:
         from . import run  # noqa: F401  (casadi, the strategies, the simulator)
 

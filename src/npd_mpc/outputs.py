@@ -56,7 +56,7 @@ def safe_file_name(name: str, what: str = "name") -> str:
     return safe
 
 
-def short_path(path: str | os.PathLike[str], limit: int = 80) -> str:
+def short_path(path: str | os.PathLike[str], limit: int = 240) -> str:
     """``path`` as text, shortened in the middle beyond ``limit`` characters (for messages)."""
     s = str(path)
     return s if len(s) <= limit else f"{s[: limit // 2]}...{s[-(limit // 2 - 3):]}"

@@ -198,8 +198,9 @@ def timeseries(result: SimulationResult, scenario: Scenario, path: str | Path,
 
 
 def animate(result: SimulationResult, scenario: Scenario, world: Any, path: str | Path,
-            fps: int = 15, max_frames: int = 120) -> Path:
-    """An animated GIF of the run (matplotlib's PillowWriter); artists are updated, not redrawn."""
+            fps: int = 15, max_frames: int = 120, progress: bool = False) -> Path:
+    """An animated GIF of the run (matplotlib's PillowWriter); artists are updated, not redrawn.
+    ``progress``: a progress bar over the frames (tqdm, on stderr)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     team = result.team
@@ -260,6 +261,11 @@ def animate(result: SimulationResult, scenario: Scenario, world: Any, path: str 
 
     anim = FuncAnimation(fig, draw, frames=idx, blit=False)
     path = Path(path)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=72)
+    from tqdm.auto import tqdm
+
+    with tqdm(total=len(idx), desc=path.name, unit="frame", disable=not progress,
+              leave=False) as bar:
+        anim.save(path, writer=PillowWriter(fps=fps), dpi=72,
+                  progress_callback=lambda i, n: bar.update(1))
     plt.close(fig)
     return path

@@ -125,9 +125,9 @@ def _write(outcome: RunOutcome, world: Any, out: Path, *, figures: bool, animate
                                                            world)
             if animate:
                 log.info("writing %s (about 0.1 s per frame)", out / "animation.gif")
-                extra = {"progress": progress} if accepts(plots.animate, "progress") else {}
                 outcome.files["animation"] = plots.animate(result, sc, world,
-                                                           out / "animation.gif", **extra)
+                                                           out / "animation.gif",
+                                                           progress=progress)
     path = out / "metrics.json"
     path.write_text(json.dumps(outcome.metrics, indent=2) + "\n")
     outcome.files["metrics"] = path

@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 from ..errors import NpdMpcError
 from ..outputs import short_path
-from .common import add_common_options, configure
+from .common import add_common_options, configure, unconfigure
 
 #: Sub-command modules, in the order ``npd-mpc --help`` lists them.
 COMMAND_MODULES = ("run", "feasibility", "plan", "batch", "report", "scenarios")
@@ -69,6 +69,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("npd-mpc: interrupted", file=sys.stderr)
         return 130
+    finally:
+        unconfigure()
 
 
 def _one_line(e: BaseException) -> str:

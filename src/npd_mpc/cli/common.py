@@ -30,21 +30,31 @@ def add_common_options(parser: argparse.ArgumentParser) -> None:
 
 
 def configure(args: argparse.Namespace) -> None:
-    """Set the package logger's level and stderr handler from ``args``; set ``args.progress``."""
+    """Set the package logger's level and stderr handler from ``args`` (until :func:`unconfigure`)
+    and set ``args.progress``."""
     global _handler
     quiet = bool(getattr(args, "quiet", False))
     verbose = int(getattr(args, "verbose", 0) or 0)
     level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[min(verbose, 2)]
-    logger = logging.getLogger(LOGGER)
-    if _handler is not None:
-        logger.removeHandler(_handler)
+    unconfigure()
     _handler = logging.StreamHandler(sys.stderr)  # the stderr of this call (tests swap it)
     _handler.setFormatter(logging.Formatter(
         "npd-mpc: %(levelname)s: %(message)s" if verbose < 2
         else "npd-mpc: %(levelname)s: %(name)s: %(message)s"))
+    logger = logging.getLogger(LOGGER)
     logger.addHandler(_handler)
     logger.setLevel(level)
     args.progress = progress_wanted(args)
+
+
+def unconfigure() -> None:
+    """Undo :func:`configure` (the package logger as a library leaves it)."""
+    global _handler
+    logger = logging.getLogger(LOGGER)
+    if _handler is not None:
+        logger.removeHandler(_handler)
+        _handler = None
+    logger.setLevel(logging.NOTSET)
 
 
 def progress_wanted(args: argparse.Namespace, stream: Any = None) -> bool:
