@@ -357,14 +357,21 @@ def test_full_disk_during_a_batch_is_one_line_and_keeps_the_stored_rows(tmp_path
                  str(small / DB_NAME)])
     argv = ["batch", "--family", "all", "--count", "60", "--seed", "0", "--strategies",
             "auto", "--workers", "0", "--out", str(small), "--no-progress"]
+    run = _sh([sys.executable, "-c", "import sys; from npd_mpc.cli import main; "
+               "sys.exit(main())", "run", "thesis-offset", "--no-figures", "--out",
+               str(small / "run")])
     res = _in_namespace(f"mount -t tmpfs -o size=512k none {small} && "
-                        f"{_sh(_cli('nap_run_fast', argv))}; echo rc=$?; {count}", timeout=180)
+                        f"{_sh(_cli('nap_run_fast', argv))}; echo rc=$?; {count}; "
+                        f"{run} 2>&1; echo rc=$?", timeout=180)
     lines = res.stdout.strip().splitlines()
     err = res.stderr.strip().splitlines()
-    assert "rc=2" in lines, (res.stdout, res.stderr)
+    assert lines[0] == "rc=2", (res.stdout, res.stderr)
     assert len(err) == 1 and "disk is full" in err[0] and "resume" in err[0], err
-    stored = int(lines[-1].split()[1])
+    stored = int(lines[1].split()[1])
     assert 0 < stored < 60, res  # what was stored before the disk filled up is still there
+    # a single run on the full disk: one line naming the file it could not write
+    assert lines[2:] == [lines[2], "rc=2"] and lines[2].startswith("npd-mpc: error: "), lines
+    assert "No space left on device" in lines[2] and str(small / "run") in lines[2], lines
 
 
 def nap_run_fast(scenario: Any, strategy: str) -> dict[str, Any]:
@@ -469,3 +476,11 @@ def test_a_store_of_the_previous_version_is_resumed_and_checked(tmp_path: Path) 
     with BatchStore(tmp_path / DB_NAME, read_only=True) as st:
         assert [(i["id"], i["part"]) for i in st.invocations()] == [(1, 1), (2, 1)]
         assert {r["invocation"] for r in st.rows()} == {2}
+
+
+def test_local_workers_without_pebble_is_one_line(tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "pebble", None)  # as if the [batch] extra was not installed
+    with pytest.raises(BatchError, match=r"pip install 'npd_mpc\[batch\]'.*--workers 0"):
+        run_batch(BatchConfig(families="corridor", count=1, seed=0, strategies=("auto",),
+                              out=tmp_path, workers=1, progress=False), standin_run)

@@ -57,13 +57,13 @@ def test_progress_bars_only_on_a_terminal() -> None:
 
 def test_batch_in_a_pipe_writes_no_progress_bar(tmp_path: Path) -> None:
     res = subprocess.run(
-        [sys.executable, "-c", _ENTRY, "batch", "--family", "corridor", "--count", "1",
-         "--strategies", "potential", "--duration", "0.2", "--workers", "0", "--out",
+        [sys.executable, "-c", _ENTRY, "batch", "--family", "corridor", "--count", "2",
+         "--strategies", "potential", "--duration", "0.2", "--workers", "2", "--out",
          str(tmp_path / "b")], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
     assert "\r" not in res.stderr and "run/s" not in res.stderr and "it/s" not in res.stderr
-    assert res.stderr == ""  # nothing at all on stderr by default
-    assert "1 runs now" in res.stdout
+    assert res.stderr == ""  # nothing at all on stderr by default (no leaked-semaphore warning)
+    assert "2 runs now" in res.stdout
 
 
 def test_run_json_prints_only_the_metrics(tmp_path: Path,

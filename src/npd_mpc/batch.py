@@ -312,6 +312,11 @@ def _worker_init(parent_pid: int, run_fn: RunFunction) -> None:
     watch_parent(parent_pid)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
     _single_threaded()
+    # tqdm (the simulator's progress bar, disabled here) would create a multiprocessing lock in
+    # the worker: a semaphore that a killed worker leaves behind. A thread lock serves.
+    from tqdm import tqdm
+
+    tqdm.set_lock(threading.RLock())
     from . import scenario  # noqa: F401  (each run validates its scenario first)
 
     if run_fn is default_run:
