@@ -156,11 +156,7 @@ def load_runs(directory: str | Path) -> tuple[pd.DataFrame, dict[str, Any]]:
     if not db.is_file():
         raise ConfigurationError(
             f"{directory}: no {DB_NAME} here; give the --out directory of an `npd-mpc batch` run")
-    try:
-        store = BatchStore(db, read_only=True)  # type: ignore[call-arg]
-    except TypeError:  # a store without a read-only mode
-        store = BatchStore(db)
-    with store:
+    with BatchStore(db, read_only=True) as store:  # never writes (a foreign file stays as it is)
         df = runs_frame(store)
         meta = {k: json.loads(v) for k, v in store.conn.execute("SELECT key, value FROM meta")}
         meta["invocations"] = _invocations(store) or meta.get("invocations")
