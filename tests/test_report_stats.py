@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import sqlite3
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +16,7 @@ import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 from test_batch import standin_run  # noqa: E402
 
-from npd_mpc.batch import DB_NAME, BatchConfig, run_batch  # noqa: E402
+from npd_mpc.batch import BatchConfig, run_batch  # noqa: E402
 from npd_mpc.report import (  # noqa: E402
     load_runs,
     mcnemar_exact,
@@ -112,21 +111,16 @@ def test_runs_csv_is_complete(batch_dir: Path) -> None:
     assert f"{k}/{n} = {k / n:.2f} [{lo:.2f}, {hi:.2f}]" in text
 
 
-def test_extended_batches_are_reported_per_part(batch_dir: Path, tmp_path: Path) -> None:
-    """A store that records invocations and parts (``runs.invocation``): a table per part."""
-    db = tmp_path / DB_NAME
-    db.write_bytes((batch_dir / DB_NAME).read_bytes())
-    with sqlite3.connect(db) as conn:
-        conn.execute("ALTER TABLE runs ADD COLUMN invocation INTEGER")
-        conn.execute("UPDATE runs SET invocation = CASE WHEN strategy = 'mpc-osqp' THEN 2 "
-                     "ELSE 1 END")
-        inv = json.loads(conn.execute("SELECT value FROM meta WHERE key = 'invocations'")
-                         .fetchone()[0])
-        inv = [dict(inv[0], part=1), dict(inv[0], part=2, extend=True)]
-        conn.execute("UPDATE meta SET value = ? WHERE key = 'invocations'", (json.dumps(inv),))
+def test_extended_batches_are_reported_per_part(tmp_path: Path) -> None:
+    """A batch extended with ``--extend`` (another strategy): the report keeps the parts apart."""
+    base = dict(families="all", count=8, seed=3, out=tmp_path, workers=0, progress=False)
+    run_batch(BatchConfig(strategies=("auto", "offset"), **base), rich_run)
+    run_batch(BatchConfig(strategies=("auto", "offset", "mpc-osqp"), extend=True, **base),
+              rich_run)
     df, meta = load_runs(tmp_path)
     assert set(df["part"]) == {1, 2}
     assert (df[df.strategy == "mpc-osqp"]["part"] == 2).all()
+    assert (df[df.strategy != "mpc-osqp"]["part"] == 1).all()
     text = summary_markdown(df, meta, [])
     assert "### Per part of the batch" in text and "--extend" in text
 

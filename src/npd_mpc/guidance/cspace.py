@@ -30,13 +30,16 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import shapely
 from numpy.typing import NDArray
 
 from ..geometry.shapes import Obstacle
+
+if TYPE_CHECKING:  # pragma: no cover
+    from ..geometry.mesh import MeshObstacle
 from .footprint import Footprint
 from .graph import corner_cones
 
@@ -85,7 +88,7 @@ class Pieces:
 
 def dilate(
     footprint: Footprint,
-    obstacles: Sequence[Obstacle],
+    obstacles: Sequence[Obstacle | MeshObstacle],
     clearance: float,
     *,
     lookahead: float,
