@@ -287,9 +287,11 @@ def plot_timeseries(result: SimulationResult, scenario: Scenario, world: Any = N
 
 
 def animate(result: SimulationResult, scenario: Scenario, world: Any, path: str | Path,
-            fps: int = 15, max_frames: int = 120, ax: Axes | None = None) -> Path:
+            fps: int = 15, max_frames: int = 120, ax: Axes | None = None,
+            progress: bool = False) -> Path:
     """An animated GIF of the run (matplotlib's PillowWriter) drawn on ``ax`` (default: a new
-    figure), zoomed to the team's neighbourhood; artists are updated, not redrawn."""
+    figure), zoomed to the team's neighbourhood; artists are updated, not redrawn.
+    ``progress``: a progress bar over the frames (tqdm, on stderr)."""
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     team = result.team
@@ -349,7 +351,12 @@ def animate(result: SimulationResult, scenario: Scenario, world: Any, path: str 
 
     anim = FuncAnimation(fig, draw, frames=idx, blit=False)
     path = Path(path)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=72)
+    from tqdm.auto import tqdm
+
+    with tqdm(total=len(idx), desc=path.name, unit="frame", disable=not progress,
+              leave=False) as bar:
+        anim.save(path, writer=PillowWriter(fps=fps), dpi=72,
+                  progress_callback=lambda i, n: bar.update(1))
     if own:
         plt.close(fig)
     return path

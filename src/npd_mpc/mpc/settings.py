@@ -9,14 +9,15 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import ConfigDict, Field, model_validator
 
 from ..guidance.settings import GuidanceSettings
+from ..validated import ValidatedModel
 
 __all__ = ["MpcSettings"]
 
 
-class MpcSettings(BaseModel):
+class MpcSettings(ValidatedModel):
     """Horizon, cost weights, limits and solver options of the MPC over the locked modes."""
 
     model_config = ConfigDict(extra="forbid")
