@@ -111,10 +111,12 @@ def test_failed_solves_fall_back_then_stop_then_recover() -> None:
     sc = load_scenario("bench-standard")
     team = sc.build_team()
     world = sc.build_world(team)
-    s = sc.strategy.model_copy(update={"max_fallback_steps": 3})
+    # the plain MPC (one candidate): the fallback chain itself (guided: tests/test_mpc_guided.py)
+    s = sc.strategy.model_copy(update={"max_fallback_steps": 3, "guided": False})
     ctrl = MpcController(team, s, world, sc.command_velocity(), solver="osqp")
     ctrl.reset(0.0, sc.q0_array())
-    _FailingBackend(ctrl.backend, set(range(5, 12)))
+    # subproblem 1 is the warm-up solve of simulate's reset; the solves of calls 4..10 fail
+    _FailingBackend(ctrl.backend, set(range(6, 13)))
     res = simulate(team, sc.q0_array(), ctrl, 2.0, dt=sc.dt, control_period=sc.control_period,
                    world=world)
     assert res.status == "completed"
@@ -237,9 +239,10 @@ def test_a_failed_solve_is_retried_at_the_next_call() -> None:
     sc = _fast_control()
     team = sc.build_team()
     world = sc.build_world(team)
-    ctrl = MpcController(team, sc.strategy, world, sc.command_velocity(), solver="osqp")
+    s = sc.strategy.model_copy(update={"guided": False})
+    ctrl = MpcController(team, s, world, sc.command_velocity(), solver="osqp")
     ctrl.reset(0.0, sc.q0_array())
-    _FailingBackend(ctrl.backend, {3})
+    _FailingBackend(ctrl.backend, {4})  # subproblem 1: the warm-up solve at simulate's reset
     res = simulate(team, sc.q0_array(), ctrl, 1.0, dt=sc.dt, control_period=0.05, world=world)
     modes = [r["mode"] for r in res.info]
     # solves 1, 2 at calls 0, 2; solve 3 (call 4) fails; call 5 solves again instead of holding

@@ -4,8 +4,9 @@ the plain MPC could not handle.
 
 Tolerances: clearances are checked against the margin less 1 mm (corner cutting between
 prediction stages and the real-time iteration's linearisation error); the grasp error stays at
-integration round-off (1e-9 m); the object path error where the analytic test says feasible is
-held to the issue's bound of 1 cm (measured: ~0.3 mm).
+the plant's RK4 integration error (1e-8 m; measured up to 4.5e-9 m when the input jumps at a
+route switch, ~1e-11 m otherwise); the object path error where the analytic test says feasible
+is held to the issue's bound of 1 cm (measured: ~0.3 mm).
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from npd_mpc.run import run_scenario
 from npd_mpc.scenario import load_scenario, scenario_from_dict
 
 CLEARANCE_TOL = 1e-3  # [m]
-GRASP_TOL = 1e-9  # [m]
+GRASP_TOL = 1e-8  # [m]
 
 
 def _thesis_with(obstacles: list[dict], duration: float = 16.0, kind: str = "mpc-osqp",
@@ -116,3 +117,29 @@ def test_wall_is_a_recorded_safe_stop_without_route() -> None:
     assert m["status"] == "stopped" and not m["collided"] and m["safe_stop"]
     assert "blocked" in m["safe_stop_reason"]
     assert set(m["mpc_route"]["applied"]) <= {"free"}  # no route within reach
+
+
+def test_a_route_that_stops_working_hands_over_to_another(monkeypatch) -> None:
+    """From t = 2 s the active route's solves are declared unusable: the controller switches to
+    another candidate at once (solving the others in the same step), without a fallback."""
+    import math
+
+    from npd_mpc.mpc.controller import MpcController
+
+    orig = MpcController._solve
+    victim: dict[str, str] = {}
+
+    def failing(self, c, z, t, target):  # type: ignore[no-untyped-def]
+        orig(self, c, z, t, target)
+        if t >= 2.0 - 1e-9 and self.active is not None:
+            victim.setdefault("label", self.active.label)
+            if c.label == victim["label"]:
+                c.usable, c.score = False, math.inf
+
+    monkeypatch.setattr(MpcController, "_solve", failing)
+    m = run_scenario(_thesis_with([_tall_cylinder(7.0, -0.2, 1.0)]), figures=False).metrics
+    _check(m)
+    first = m["mpc_route"]["switches"][0]
+    assert first["from"] == victim["label"] and abs(first["t"] - 2.0) < 1e-9
+    assert "not usable" in first["why"] and first["to"] != "free"
+    assert m["fallbacks"]["shifted_plan"] == 0 and not m["safe_stop"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -138,10 +139,12 @@ class Backend(ABC):
         ubar: FloatArray,
         iterations: int = 1,
         tolerance: float = 1e-4,
+        callback: Callable[[int, float], None] | None = None,
     ) -> SolveResult:
         """Solve from state ``z0`` at time ``t0`` [s], starting at the guess (zbar, ubar).
 
         ``zbar`` (H+1, n_z) should start at z0 (a rollout of ``ubar`` is a good guess).
+        ``callback(iteration, step)`` is called after each outer iteration (progress display).
         """
         pr = self.problem
         lay = pr.layout
@@ -165,6 +168,8 @@ class Backend(ABC):
             zz, uu, _ = lay.split(sub.w)
             step = max(float(np.max(np.abs(zz - zbar))), float(np.max(np.abs(uu - ubar))))
             zbar, ubar = zz.copy(), uu.copy()
+            if callback is not None:
+                callback(sqp, step)
             if step < tolerance:
                 break
         if w_best is None or rows is None:

@@ -94,7 +94,7 @@ def plan_scenario(
     iterations: int | None = None,
     clearance_tolerance: float = 1e-3,
     grasp_tolerance: float = 1e-6,
-    progress: Callable[[str], None] | None = None,
+    progress: bool | Callable[[str], None] | None = None,
 ) -> PlanOutcome:
     """Plan ``scenario``'s whole manoeuvre offline, replay it, check it and (``out_dir``) write
     ``plan.csv`` (t, z, u per stage), ``trajectory.csv`` (the replay) and ``plan.json``.
@@ -105,7 +105,8 @@ def plan_scenario(
     the first whose replay holds is kept (else the one whose replay came closest).
     ``checks["ok"]`` means: solved, the replay ran to the end with every clearance >= the
     margin less ``clearance_tolerance`` [m] and the grasp error <= ``grasp_tolerance`` [m].
-    ``progress`` receives a line per candidate tried.
+    ``progress``: True for a progress bar over the candidates' iterations (tqdm, on stderr),
+    or a callable that receives a line per candidate tried.
     """
     st = getattr(scenario, "strategy", None)
     if not isinstance(st, MpcSettings) and hasattr(scenario, "with_strategy"):
@@ -135,14 +136,30 @@ def plan_scenario(
     t_grid = np.arange(stages + 1, dtype=np.float64) * problem.step
     best: PlanOutcome | None = None
     tried: list[dict[str, Any]] = []
+    bar = None
+    if progress is True:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_iter * len(candidates), desc="plan", unit="it", leave=False)
     for k, (label, ref) in enumerate(candidates):
-        if progress is not None:
+        if callable(progress):
             progress(f"planning candidate {k + 1}/{len(candidates)}: {label}")
+        if bar is not None:
+            bar.set_description(f"plan: {label}")
         backend = template if k == 0 else _clone(template)
         ubar = np.zeros((stages, model.n_u))
         ubar[:, :2] = ref.v_ref
         zbar = problem.rollout(z0, ubar)
-        res = backend.solve(z0, 0.0, ref, zbar, ubar, n_iter, settings.tolerance)
+        done = [0]
+
+        def tick(it: int, step: float, done: list[int] = done) -> None:
+            if bar is not None:
+                bar.update(it - done[0])
+                done[0] = it
+
+        res = backend.solve(z0, 0.0, ref, zbar, ubar, n_iter, settings.tolerance, callback=tick)
+        if bar is not None:
+            bar.update(n_iter - done[0])  # converged early: the rest of this candidate's share
         outcome = _replay(scenario, settings, name, team, world, q0, problem, res, t_grid,
                           clearance_tolerance, grasp_tolerance)
         outcome.checks["route"] = label
@@ -152,6 +169,8 @@ def plan_scenario(
             best = outcome
         if outcome.ok:
             break
+    if bar is not None:
+        bar.close()
     assert best is not None
     best.checks["candidates"] = tried
     if out_dir is not None:
