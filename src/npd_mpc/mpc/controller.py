@@ -176,7 +176,7 @@ class MpcController(Controller):
                 self.settings.fresh_stages, self.settings.reuse_radius,
             )
             self.backend = make_backend(self.solver, self.problem, clear)
-            self.guidance = None
+        self.guidance = None  # the guidance plans from this start (its commanded line, origin)
         assert self.backend is not None and self.problem is not None
         self.backend.reset()
         self.backend.clearance.reset()
