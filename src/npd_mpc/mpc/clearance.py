@@ -26,11 +26,16 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ..geometry.narrowphase import WorldArrays
 from ..reduced import ReducedModel
 from ..team import FloatArray, NumericFunction
 from .problem import ClearanceRows
 
 __all__ = ["ClearanceModel", "pair_label"]
+
+#: A stage point's candidate rows: constants c (m,), gradients (m, n_z) and pair codes (m,) of
+#: ``distance ~ c + grad^T z``.
+Candidates = tuple[FloatArray, FloatArray, np.ndarray]
 
 
 def pair_label(kind: str, robot: int, other: int, is_robot_pair: bool) -> str:
@@ -57,6 +62,10 @@ class ClearanceModel:
     margin: the required clearance [m] (pairs vertically apart by more can never bind).
     refresh, fresh_stages, reuse_radius: reuse of rows between calls (see :meth:`rows`);
         ``refresh = 1`` queries every point on every call.
+    narrow_phase: ``"batch"`` (default): every stage point of a call in one vectorised query
+        (:class:`~npd_mpc.geometry.narrowphase.WorldArrays`); ``"pairs"``: the world's own
+        per-pair query, stage point by stage point (the reference the batch path is tested
+        against; also used when the world has obstacle types the batch path does not know).
     """
 
     def __init__(
@@ -71,6 +80,7 @@ class ClearanceModel:
         refresh: int = 1,
         fresh_stages: int = 3,
         reuse_radius: float = 0.05,
+        narrow_phase: str = "batch",
     ) -> None:
         self.world = world
         self.model = model
@@ -85,10 +95,11 @@ class ClearanceModel:
         self.fresh_stages = int(fresh_stages)
         self.reuse_radius = float(reuse_radius)
         self._cache: dict[int, tuple] = {}
-        self._circles_at: dict[float, FloatArray] = {}  # moving obstacles' circles per time
         self._labels: dict[tuple, str] = {}
         self._maps: dict[tuple[str, int], NumericFunction] = {}
         self._obstacle_world = None
+        self._arrays: WorldArrays | None = None
+        self._names: dict[int, str] = {}
         self._disc_radii: FloatArray | None = None
         if world is not None:
             from ..geometry import World
@@ -115,6 +126,16 @@ class ClearanceModel:
             self._body_r = np.array([b[1] for b in self._bodies])
             self._body_robot = np.array([b[0] for b in self._bodies], dtype=int)
             self._body_z = np.array([(b[2], b[3]) for b in self._bodies]).reshape(-1, 2)
+            if narrow_phase not in ("batch", "pairs"):
+                raise ValueError(f"narrow_phase must be 'batch' or 'pairs', got {narrow_phase!r}")
+            arrays = WorldArrays(self._obstacle_world)
+            if narrow_phase == "batch" and arrays.supported:
+                self._arrays = arrays
+            # obstacle bounding circles at t = 0 and their velocities (moving ones translate)
+            circ0 = np.array(self._obstacle_circles_at(0.0), dtype=float).reshape(-1, 5)
+            self._circ0 = circ0
+            self._circ_vel = np.array([o.velocity for o in world.obstacles],
+                                      dtype=float).reshape(-1, 2)
 
     # ------------------------------------------------------------------ layout
     @property
@@ -149,9 +170,13 @@ class ClearanceModel:
         return out
 
     def _obstacle_circles(self, t: float) -> list[tuple[float, float, float, float, float]]:
+        """Bounding circle and heights (cx, cy, R, bottom, top) of every obstacle at ``t``."""
         static = self._static_circles
         if static is not None:
             return static
+        return self._obstacle_circles_at(t)
+
+    def _obstacle_circles_at(self, t: float) -> list[tuple[float, float, float, float, float]]:
         out = []
         for o in self.world.obstacles:  # type: ignore[union-attr]
             core, r2 = o.footprint(t)
@@ -161,21 +186,15 @@ class ClearanceModel:
                         float(np.max(np.hypot(*(pts - c).T))) + float(r2), o.bottom, o.top))
         return out
 
-    def _circle_array(self, t: float) -> FloatArray:
-        """:meth:`_obstacle_circles` at ``t`` as an (O, 5) array, kept per time for moving
-        obstacles (the stage times of consecutive calls recur)."""
+    def _circles_all(self, times: FloatArray) -> FloatArray:
+        """(M, O, 5) :meth:`_obstacle_circles` at every time: moving obstacles' circles are
+        translated by velocity * t (their shapes only translate)."""
+        c0 = self._circ0
         if self._static_circles is not None:
-            arr = self.__dict__.get("_static_array")
-            if arr is None:
-                arr = self._static_array = np.array(self._static_circles, dtype=float).reshape(-1, 5)
-            return arr
-        arr = self._circles_at.get(t)
-        if arr is None:
-            if len(self._circles_at) > 4096:
-                self._circles_at.clear()
-            arr = np.array(self._obstacle_circles(t), dtype=float).reshape(-1, 5)
-            self._circles_at[t] = arr
-        return arr
+            return np.broadcast_to(c0, (len(times),) + c0.shape)
+        out = np.repeat(c0[None], len(times), axis=0)
+        out[:, :, 0:2] += self._circ_vel[None] * np.asarray(times, dtype=float)[:, None, None]
+        return out
 
     def _near_all(self, zz: FloatArray, qq: FloatArray, times: FloatArray) -> np.ndarray:
         """For every point zz[k] (configuration qq[k]) at times[k], (M,) bool: False when no body
@@ -184,7 +203,7 @@ class ClearanceModel:
         m = zz.shape[0]
         if not len(self.world.obstacles):  # type: ignore[union-attr]
             return np.zeros(m, dtype=bool)
-        circ = np.stack([self._circle_array(float(t)) for t in times])  # (M, O, 5)
+        circ = self._circles_all(times)  # (M, O, 5)
         rob = self._body_robot
         px = np.where(rob < 0, zz[:, :1], qq[:, 5 * np.maximum(rob, 0)])  # (M, B)
         py = np.where(rob < 0, zz[:, 1:2], qq[:, 5 * np.maximum(rob, 0) + 1])
@@ -213,13 +232,19 @@ class ClearanceModel:
         z = ca.SX.sym("z", self.model.n_z)
         q = self.model.q_expr(z)
         pairs = [(i, j) for i in range(n) for j in range(i + 1, n)]
-        d = ca.vertcat(*[
-            ca.sqrt((q[5 * i] - q[5 * j]) ** 2 + (q[5 * i + 1] - q[5 * j + 1]) ** 2 + 1e-18)
-            - self._disc_radii[i] - self._disc_radii[j]
-            for i, j in pairs
-        ])
+        d = self._disc_expr(q)
         fn = ca.Function("disc_pairs", [z], [ca.vertcat(d, ca.vec(ca.jacobian(d, z)))])
         return NumericFunction(fn), pairs
+
+    def _disc_expr(self, q: ca.SX) -> ca.SX:
+        """Distances of every platform-disc pair (i < j) at configuration q [m]."""
+        assert self._disc_radii is not None
+        n = self.model.team.n_robots
+        return ca.vertcat(*[
+            ca.sqrt((q[5 * i] - q[5 * j]) ** 2 + (q[5 * i + 1] - q[5 * j + 1]) ** 2 + 1e-18)
+            - self._disc_radii[i] - self._disc_radii[j]
+            for i in range(n) for j in range(i + 1, n)
+        ])
 
     def disc_pair_rows(self, zz: FloatArray) -> tuple[FloatArray, FloatArray, list[tuple[int, int]]]:
         """Platform-disc distances (M, P) [m] and gradients (M, P, n_z) at states zz (M, n_z)."""
@@ -252,7 +277,6 @@ class ClearanceModel:
         first ``fresh_stages`` stages, which are always queried."""
         h = zz.shape[0] - 1
         n_z = zz.shape[1]
-        kp = self.k_pairs
         out = ClearanceRows.empty(h, self.rows_per_stage, n_z, self.theta)
         out.labels = [[] for _ in range(h)]
         out.point = zz.copy()
@@ -260,100 +284,227 @@ class ClearanceModel:
         if self.world is None:
             return out
         old, self._cache = self._cache, {}
-        pts = np.asarray(zz[1:], dtype=float)
+        pts = np.array(zz[1:], dtype=float)  # (a copy: the reuse cache keeps views of it)
         times = np.asarray(times, dtype=float).reshape(h)
-        # the configurations of every stage point and the bounding-circle test, one call each
-        qq = np.asarray(self._mapped("q_of_z", h)(pts.T)).reshape(-1, h).T
+        # everything smooth in z for every stage point in one mapped call: q, dq/dz, the bodies'
+        # cores and kinematics, the platform discs
+        outs = self._stage_map(h).call_all(pts.T)
+        qq = outs[0].T
         near = self._near_all(pts, qq, times)
-        discs = self.disc_pair_rows(pts) if self._disc_pairs is not None else None
-        stage_cands: list[tuple[FloatArray, FloatArray, list[str]]] = []
+        keys = [round(t * 1e6) for t in times.tolist()]
+        cands: list[Candidates | None] = [None] * h
+        todo = []
         for k in range(h):
-            t = float(times[k])
-            z = zz[k + 1]
-            cand = self._cached_query(old, z, t, k + 1 <= self.fresh_stages, qq[k], bool(near[k]))
-            if discs is not None:
-                d, g, pairs = discs
-                sel = np.flatnonzero(d[k] < self.cutoff)
-                if sel.size:
-                    gk = g[k, sel]
-                    cand = (np.concatenate([cand[0], d[k, sel] - gk @ z]),
-                            np.concatenate([cand[1], gk]),
-                            cand[2] + [f"platform{pairs[j][0]}-platform{pairs[j][1]}" for j in sel])
-            stage_cands.append(cand)
-            self._fill(out, k, 0, cand, z)
+            hit = self._reused(old, keys[k], pts[k], k + 1 <= self.fresh_stages)
+            if hit is not None:
+                cands[k] = hit
+            elif near[k]:
+                todo.append(k)
+            else:
+                cands[k] = self._none
+                self._cache[keys[k]] = (pts[k], self._none, 0)
+        if todo:
+            self.evaluations += len(todo)
+            if self._arrays is not None:
+                fresh = self._query_batch(np.array(todo), pts, times, outs)
+            else:
+                fresh = [self._query(pts[k], float(times[k]), qq[k], True) for k in todo]
+            for k, cand in zip(todo, fresh):
+                cands[k] = cand
+                self._cache[keys[k]] = (pts[k], cand, 0)
+        stage_c, stage_g, stage_l, stage_k = self._stack(cands)  # type: ignore[arg-type]
+        if self._disc_pairs is not None:
+            # platform discs for every stage point (never reused), after each stage's pairs
+            p = len(self._disc_pairs[1])
+            d = outs[-2].T  # (H, P)
+            ks, js = np.nonzero(d < self.cutoff)
+            if ks.size:
+                gk = outs[-1].reshape(p, h, n_z)[js, ks]
+                stage_c = np.concatenate([stage_c, d[ks, js] - np.einsum("pn,pn->p", gk, pts[ks])])
+                stage_g = np.concatenate([stage_g, gk])
+                stage_l = np.concatenate([stage_l, self._disc_codes[js]])
+                stage_k = np.concatenate([stage_k, ks])
+                order = np.argsort(stage_k, kind="stable")
+                stage_c, stage_g = stage_c[order], stage_g[order]
+                stage_l, stage_k = stage_l[order], stage_k[order]
+        if not stage_k.size:
+            return out
+        self._fill_all(out, 0, stage_c, stage_g, stage_l, stage_k, pts, "")
         if self.midpoints:
             # midpoint rows reuse the affine rows (supporting half-spaces) of the two adjacent
-            # stage points, imposed half-way: no extra geometry query
-            for k in range(h):
-                cur = stage_cands[k]
-                if k > 0 and len(stage_cands[k - 1][0]):
-                    prev = stage_cands[k - 1]
-                    cand = (np.concatenate([prev[0], cur[0]]), np.concatenate([prev[1], cur[1]]),
-                            prev[2] + cur[2])
-                else:
-                    cand = cur
-                self._fill(out, k, kp, cand, 0.5 * (zz[k] + zz[k + 1]), "@mid")
+            # stage points, imposed half-way: block k gets stage k-1's rows, then stage k's
+            prev = stage_k + 1 < h
+            blk = np.concatenate([stage_k[prev] + 1, stage_k])
+            order = np.argsort(blk, kind="stable")
+            mids = 0.5 * (zz[:-1] + zz[1:])
+            self._fill_all(out, self.k_pairs, np.concatenate([stage_c[prev], stage_c])[order],
+                           np.concatenate([stage_g[prev], stage_g])[order],
+                           np.concatenate([stage_l[prev], stage_l])[order], blk[order], mids,
+                           "@mid")
         return out
 
-    def _cached_query(self, old: dict, z: FloatArray, t: float, fresh: bool,
-                      q: FloatArray, near: bool) -> tuple:
-        key = round(t * 1e6)
-        hit = None if fresh or self.refresh <= 1 else old.get(key)
-        if hit is not None:
-            zp, cand, age = hit
-            if age + 1 < self.refresh and float(np.max(np.abs(z - zp))) <= self.reuse_radius:
-                self._cache[key] = (zp, cand, age + 1)
-                self.reused += 1
-                return cand
-        cand = self._query(z, t, q, near)
-        self._cache[key] = (z.copy(), cand, 0)
-        return cand
+    def _stage_map(self, h: int) -> NumericFunction:
+        """The stage function (q, dq/dz, [bodies], [discs] of one z) mapped over h points."""
+        key = ("stage", h)
+        fn = self._maps.get(key)
+        if fn is None:
+            if len(self._maps) > 16:
+                self._maps.clear()
+            z = ca.SX.sym("z", self.model.n_z)
+            q = self.model.q_expr(z)
+            outs = [q, ca.jacobian(q, z)]
+            if self._arrays is not None:
+                outs += list(self._arrays.body_expr(q))
+            if self._disc_radii is not None:
+                d = self._disc_expr(q)
+                outs += [d, ca.jacobian(d, z)]
+            stage = ca.Function("clearance_stage", [z], outs)
+            fn = self._maps[key] = NumericFunction(stage.map(h))
+        return fn
+
+    @cached_property
+    def _disc_codes(self) -> np.ndarray:
+        dp = self._disc_pairs
+        assert dp is not None
+        n = self.model.team.n_robots
+        return np.array([self._n_pair_codes + u * n + v for u, v in dp[1]], dtype=np.int64)
+
+    @cached_property
+    def _none(self) -> Candidates:
+        nz = self.model.n_z
+        return (np.empty(0), np.empty((0, nz)), np.empty(0, dtype=np.int64))
+
+    @cached_property
+    def _n_pair_codes(self) -> int:
+        """Label codes: body b, obstacle o -> b * O + o; platform pair (u, v) -> this + u N + v."""
+        w = self._obstacle_world
+        return len(w.bodies) * len(w.obstacles)  # type: ignore[union-attr]
+
+    def _stack(self, cands: list[Candidates]) -> tuple[FloatArray, FloatArray, np.ndarray,
+                                                        np.ndarray]:
+        sizes = [len(c[0]) for c in cands]
+        if not sum(sizes):
+            nz = self.model.n_z
+            return np.empty(0), np.empty((0, nz)), np.empty(0, np.int64), np.empty(0, np.int64)
+        return (np.concatenate([c[0] for c in cands]), np.concatenate([c[1] for c in cands]),
+                np.concatenate([c[2] for c in cands]),
+                np.repeat(np.arange(len(cands)), sizes))
+
+    def _reused(self, old: dict, key: int, z: FloatArray, fresh: bool) -> Candidates | None:
+        """The previous call's rows of the point z at time key * 1e-6 [s] if they may be reused
+        (see :meth:`rows`), else None."""
+        if fresh or self.refresh <= 1:
+            return None
+        hit = old.get(key)
+        if hit is None:
+            return None
+        zp, cand, age = hit
+        if age + 1 < self.refresh and float(np.max(np.abs(z - zp))) <= self.reuse_radius:
+            self._cache[key] = (zp, cand, age + 1)
+            self.reused += 1
+            return cand
+        return None
+
+    def _query_batch(self, todo: np.ndarray, pts: FloatArray, times: FloatArray,
+                     outs: tuple[FloatArray, ...]) -> list[Candidates]:
+        """:meth:`_query` of the stage points ``todo`` in one vectorised world query (``outs``:
+        the stage function's values at every stage point, :meth:`_stage_map`)."""
+        arrays = self._arrays
+        assert arrays is not None
+        h = pts.shape[0]
+        cores, kin, cen = arrays.unpack(outs[2], outs[3], outs[4], h)
+        res = arrays.clearances(None, times[todo], self.cutoff, skip_vertical=True,
+                                bodies=(cores[todo], kin[todo], cen[todo]))
+        nz = self.model.n_z
+        if not res.stage.size:
+            return [self._none] * len(todo)
+        jac = outs[1].reshape(-1, h, nz)  # (5N, H, n_z)
+        bounds = np.searchsorted(res.stage, np.arange(len(todo) + 1))
+        n_o = arrays.n_obs
+        n = arrays.n
+        other_code = np.where(res.is_robot_pair,
+                              self._n_pair_codes + arrays.bodies_robot[res.body] * n + res.other,
+                              res.body * n_o + res.other)
+        out: list[Candidates] = []
+        for j, k in enumerate(todo.tolist()):
+            lo, hi = bounds[j], bounds[j + 1]
+            if lo == hi:
+                out.append(self._none)
+                continue
+            g = res.grad_q[lo:hi] @ jac[:, k, :]
+            keep = np.linalg.norm(g, axis=1) > 1e-12
+            if not self.robot_pairs:
+                keep &= ~res.is_robot_pair[lo:hi]
+            idx = np.flatnonzero(keep)
+            gi = g[idx]
+            out.append((res.distance[lo:hi][idx] - gi @ pts[k], gi, other_code[lo:hi][idx]))
+        return out
 
     def _query(self, z: FloatArray, t: float, q: FloatArray,
-               near: bool) -> tuple[FloatArray, FloatArray, list[str]]:
-        """(constants c (m,), gradients (m, n_z), labels) of the obstacle pairs near z at time t,
-        with distance ~ c + grad^T z; ``q`` is the configuration of z and ``near`` its bound test
-        (:meth:`_near_all`)."""
-        nz = self.model.n_z
-        none: tuple[FloatArray, FloatArray, list[str]] = (np.empty(0), np.empty((0, nz)), [])
+               near: bool) -> Candidates:
+        """(constants c (m,), gradients (m, n_z), label codes (m,)) of the obstacle pairs near z
+        at time t, with distance ~ c + grad^T z: the world's per-pair query; ``q`` is the
+        configuration of z and ``near`` its bound test (:meth:`_near_all`)."""
         if not near:
-            return none
+            return self._none
         # World.clearances_z without its per-call conversions (q comes from the mapped call)
         res = self._obstacle_world.clearances(  # type: ignore[union-attr]
             q, t=t, cutoff=self.cutoff, gradients=True
         )
-        self.evaluations += 1
         if not len(res):
-            return none
+            return self._none
         assert res.grad_q is not None
         g = res.grad_q @ self.model.num["dq_dz"](z)
         keep = np.linalg.norm(g, axis=1) > 1e-12
         if not self.robot_pairs:
             keep &= ~res.is_robot_pair
         idx = np.flatnonzero(keep)
-        labels = [self._label(str(res.kind[j]), int(res.robot[j]), int(res.other[j]),
-                              bool(res.is_robot_pair[j])) for j in idx]
+        w = self._obstacle_world
+        n_o, n = len(w.obstacles), self.model.team.n_robots  # type: ignore[union-attr]
+        bodies = w.bodies  # type: ignore[union-attr]
+        codes = np.array([
+            self._n_pair_codes + int(res.robot[j]) * n + int(res.other[j]) if res.is_robot_pair[j]
+            else bodies.index((str(res.kind[j]), int(res.robot[j]))) * n_o + int(res.other[j])
+            for j in idx], dtype=np.int64)
         gi = g[idx]
-        return res.distance[idx] - gi @ z, gi, labels
+        return res.distance[idx] - gi @ z, gi, codes
 
-    def _label(self, kind: str, robot: int, other: int, is_robot_pair: bool) -> str:
-        key = (kind, robot, other, is_robot_pair)
-        lab = self._labels.get(key)
+    def _name(self, code: int) -> str:
+        """Label of a pair code (see :attr:`_n_pair_codes`)."""
+        lab = self._names.get(code)
         if lab is None:
-            lab = self._labels[key] = pair_label(kind, robot, other, is_robot_pair)
+            w = self._obstacle_world
+            base = self._n_pair_codes
+            if code >= base:
+                u, v = divmod(code - base, self.model.team.n_robots)
+                lab = pair_label("platform", u, v, True)
+            else:
+                b, o = divmod(code, len(w.obstacles))  # type: ignore[union-attr]
+                kind, robot = w.bodies[b]  # type: ignore[union-attr]
+                lab = pair_label(kind, robot, o, False)
+            lab = self._names[code] = lab
         return lab
 
-    def _fill(self, out: ClearanceRows, k: int, col: int,
-              cand: tuple[FloatArray, FloatArray, list[str]], z: FloatArray,
-              suffix: str = "") -> None:
-        c, g, labels = cand
-        if not len(c):
+    def _fill_all(self, out: ClearanceRows, col: int, c: FloatArray, g: FloatArray,
+                  codes: np.ndarray, blocks: np.ndarray, points: FloatArray, suffix: str) -> None:
+        """Rows of every block at once: per block (``blocks``, ascending, candidates in their
+        order) the K smallest linearised distances at ``points[block]`` (stable order)."""
+        if not blocks.size:
             return
-        dist = c + g @ z
-        order = np.argsort(dist, kind="stable")[: self.k_pairs]
-        m = order.size
-        out.distance[k, col : col + m] = dist[order]
-        out.grad[k, col : col + m] = g[order]
-        out.offset[k, col : col + m] = c[order]  # type: ignore[index]
-        out.active[k, col : col + m] = True
-        out.labels[k] += [labels[j] + suffix for j in order.tolist()]
+        dist = c + np.einsum("pn,pn->p", g, points[blocks])
+        seq = np.arange(blocks.size)
+        order = np.lexsort((seq, dist, blocks))
+        bs = blocks[order]
+        first = np.searchsorted(bs, bs, side="left")
+        rank = np.arange(bs.size) - first
+        sel = rank < self.k_pairs
+        o, b, r = order[sel], bs[sel], rank[sel] + col
+        out.distance[b, r] = dist[o]
+        out.grad[b, r] = g[o]
+        out.offset[b, r] = c[o]  # type: ignore[index]
+        out.active[b, r] = True
+        names = self._name
+        cuts = np.searchsorted(b, np.arange(out.distance.shape[0] + 1))
+        lab = codes[o].tolist()
+        for k in np.flatnonzero(np.diff(cuts)).tolist():
+            out.labels[k] += [names(x) + suffix for x in lab[cuts[k] : cuts[k + 1]]]
