@@ -101,6 +101,7 @@ class Backend(ABC):
     def __init__(self, problem: MpcProblem, clearance: ClearanceModel) -> None:
         self.problem = problem
         self.clearance = clearance
+        clearance.prepare(problem.horizon)
 
     @abstractmethod
     def _subproblem(

@@ -26,7 +26,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ..geometry.narrowphase import WorldArrays
+from ..geometry import compiled
+from ..geometry.arrays import WorldArrays
 from ..reduced import ReducedModel
 from ..team import FloatArray, NumericFunction
 from .problem import ClearanceRows
@@ -62,10 +63,11 @@ class ClearanceModel:
     margin: the required clearance [m] (pairs vertically apart by more can never bind).
     refresh, fresh_stages, reuse_radius: reuse of rows between calls (see :meth:`rows`);
         ``refresh = 1`` queries every point on every call.
-    narrow_phase: ``"batch"`` (default): every stage point of a call in one vectorised query
-        (:class:`~npd_mpc.geometry.narrowphase.WorldArrays`); ``"pairs"``: the world's own
-        per-pair query, stage point by stage point (the reference the batch path is tested
-        against; also used when the world has obstacle types the batch path does not know).
+    narrow_phase: ``"compiled"`` (default): every stage point of a call in one compiled query
+        (:mod:`npd_mpc.geometry.compiled`, needs numba); ``"pairs"``: the world's own per-pair
+        query, stage point by stage point (the reference the compiled path is tested against;
+        also used without numba and when the world has obstacle types the compiled path does not
+        know).
     """
 
     def __init__(
@@ -80,7 +82,7 @@ class ClearanceModel:
         refresh: int = 1,
         fresh_stages: int = 3,
         reuse_radius: float = 0.05,
-        narrow_phase: str = "batch",
+        narrow_phase: str = "compiled",
     ) -> None:
         self.world = world
         self.model = model
@@ -126,10 +128,11 @@ class ClearanceModel:
             self._body_r = np.array([b[1] for b in self._bodies])
             self._body_robot = np.array([b[0] for b in self._bodies], dtype=int)
             self._body_z = np.array([(b[2], b[3]) for b in self._bodies]).reshape(-1, 2)
-            if narrow_phase not in ("batch", "pairs"):
-                raise ValueError(f"narrow_phase must be 'batch' or 'pairs', got {narrow_phase!r}")
+            if narrow_phase not in ("compiled", "pairs"):
+                raise ValueError(
+                    f"narrow_phase must be 'compiled' or 'pairs', got {narrow_phase!r}")
             arrays = WorldArrays(self._obstacle_world)
-            if narrow_phase == "batch" and arrays.supported:
+            if narrow_phase == "compiled" and arrays.supported and compiled.AVAILABLE:
                 self._arrays = arrays
             # obstacle bounding circles at t = 0 and their velocities (moving ones translate)
             circ0 = np.array(self._obstacle_circles_at(0.0), dtype=float).reshape(-1, 5)
@@ -203,16 +206,25 @@ class ClearanceModel:
         m = zz.shape[0]
         if not len(self.world.obstacles):  # type: ignore[union-attr]
             return np.zeros(m, dtype=bool)
+        cols, thr = self._near_tables
+        ref = np.concatenate([zz[:, :2], qq], axis=1)[:, cols]  # (M, 2, B) reference points
         circ = self._circles_all(times)  # (M, O, 5)
+        d = np.hypot(ref[:, None, 0, :] - circ[:, :, 0:1], ref[:, None, 1, :] - circ[:, :, 1:2])
+        return np.any(d < thr, axis=(1, 2))
+
+    @cached_property
+    def _near_tables(self) -> tuple[np.ndarray, FloatArray]:
+        """Columns of (z[:2], q) holding each body class's reference point (2, B), and the (O, B)
+        thresholds cutoff + R_o + R_b of :meth:`_near_all` (-inf where the heights are apart by
+        more than the margin)."""
         rob = self._body_robot
-        px = np.where(rob < 0, zz[:, :1], qq[:, 5 * np.maximum(rob, 0)])  # (M, B)
-        py = np.where(rob < 0, zz[:, 1:2], qq[:, 5 * np.maximum(rob, 0) + 1])
+        cols = np.stack([np.where(rob < 0, 0, 2 + 5 * np.maximum(rob, 0)),
+                         np.where(rob < 0, 1, 3 + 5 * np.maximum(rob, 0))])
+        c0 = self._circ0
         zb, zt = self._body_z[:, 0], self._body_z[:, 1]
-        ob, ot = circ[:, :, 3], circ[:, :, 4]  # (M, O)
-        vertical = np.maximum(zb[None, None, :] - ot[:, :, None], ob[:, :, None] - zt[None, None, :])
-        d = (np.hypot(px[:, None, :] - circ[:, :, 0:1], py[:, None, :] - circ[:, :, 1:2])
-             - circ[:, :, 2:3] - self._body_r[None, None, :])
-        return np.any((vertical <= self.margin) & (d < self.cutoff), axis=(1, 2))
+        vertical = np.maximum(zb[None, :] - c0[:, 4:5], c0[:, 3:4] - zt[None, :])
+        thr = self.cutoff + c0[:, 2:3] + self._body_r[None, :]
+        return cols, np.where(vertical <= self.margin, thr, -np.inf)
 
     def _mapped(self, name: str, m: int) -> NumericFunction:
         """The reduced model's function ``name`` mapped over m points (one call for all)."""
@@ -266,6 +278,17 @@ class ClearanceModel:
         """Forget the rows kept for reuse (a new run)."""
         self._cache = {}
 
+    def prepare(self, horizon: int) -> None:
+        """Build everything :meth:`rows` needs for ``horizon`` stage points (the mapped stage
+        function, the compiled kernels, the label table), so that the first call is as fast as
+        the others."""
+        if self.world is None:
+            return
+        self._stage_map(int(horizon))
+        if self._arrays is not None:
+            compiled.warm_up(self.model.n_z)
+        self._label_table(0)
+
     def rows(self, zz: FloatArray, times: FloatArray) -> ClearanceRows:
         """Rows for the stage intervals of the predicted states ``zz`` (H+1, n_z); ``times`` (H,)
         are the absolute times [s] of the stage points ``zz[1:]`` (moving obstacles are taken
@@ -277,14 +300,15 @@ class ClearanceModel:
         first ``fresh_stages`` stages, which are always queried."""
         h = zz.shape[0] - 1
         n_z = zz.shape[1]
-        out = ClearanceRows.empty(h, self.rows_per_stage, n_z, self.theta)
+        r = self.rows_per_stage
+        out = ClearanceRows(np.full((h, r), np.inf), np.zeros((h, r, n_z)),
+                            np.zeros((h, r), dtype=bool), self.theta)
         out.labels = [[] for _ in range(h)]
-        out.point = zz.copy()
-        out.offset = np.zeros((h, self.rows_per_stage))
+        out.point = np.array(zz, dtype=float)
+        out.offset = np.zeros((h, r))
         if self.world is None:
             return out
-        old, self._cache = self._cache, {}
-        pts = np.array(zz[1:], dtype=float)  # (a copy: the reuse cache keeps views of it)
+        pts = out.point[1:]  # (the reuse cache keeps views of this copy)
         times = np.asarray(times, dtype=float).reshape(h)
         # everything smooth in z for every stage point in one mapped call: q, dq/dz, the bodies'
         # cores and kinematics, the platform discs
@@ -292,34 +316,41 @@ class ClearanceModel:
         qq = outs[0].T
         near = self._near_all(pts, qq, times)
         keys = [round(t * 1e6) for t in times.tolist()]
-        cands: list[Candidates | None] = [None] * h
-        todo = []
+        cands = self._reuse(keys, pts)
+        todo = [k for k in range(h) if cands[k] is None and near[k]]
         for k in range(h):
-            hit = self._reused(old, keys[k], pts[k], k + 1 <= self.fresh_stages)
-            if hit is not None:
-                cands[k] = hit
-            elif near[k]:
-                todo.append(k)
-            else:
+            if cands[k] is None and not near[k]:
                 cands[k] = self._none
                 self._cache[keys[k]] = (pts[k], self._none, 0)
         if todo:
             self.evaluations += len(todo)
             if self._arrays is not None:
-                fresh = self._query_batch(np.array(todo), pts, times, outs)
+                fresh = self._query_batch(np.array(todo, dtype=np.int64), pts, times, outs)
             else:
                 fresh = [self._query(pts[k], float(times[k]), qq[k], True) for k in todo]
             for k, cand in zip(todo, fresh):
                 cands[k] = cand
                 self._cache[keys[k]] = (pts[k], cand, 0)
         stage_c, stage_g, stage_l, stage_k = self._stack(cands)  # type: ignore[arg-type]
-        if self._disc_pairs is not None:
+        nd = len(self._disc_pairs[1]) if self._disc_pairs is not None else 0
+        if self._arrays is not None:
+            from ..geometry import compiled
+
+            sel = np.full((h, r), -1, dtype=np.int64)
+            disc_d = outs[-2].T if nd else np.zeros((h, 0))
+            disc_g = outs[-1].reshape(nd, h, n_z) if nd else np.zeros((0, h, n_z))
+            compiled.assemble_rows(
+                stage_c, stage_g, stage_l, stage_k, np.ascontiguousarray(disc_d), disc_g,
+                self._disc_codes if nd else np.zeros(0, np.int64), self.cutoff, out.point,
+                self.k_pairs, self.midpoints, out.distance, out.grad, out.offset, out.active, sel)
+            self._labels_from(out, sel)
+            return out
+        if nd:
             # platform discs for every stage point (never reused), after each stage's pairs
-            p = len(self._disc_pairs[1])
             d = outs[-2].T  # (H, P)
             ks, js = np.nonzero(d < self.cutoff)
             if ks.size:
-                gk = outs[-1].reshape(p, h, n_z)[js, ks]
+                gk = outs[-1].reshape(nd, h, n_z)[js, ks]
                 stage_c = np.concatenate([stage_c, d[ks, js] - np.einsum("pn,pn->p", gk, pts[ks])])
                 stage_g = np.concatenate([stage_g, gk])
                 stage_l = np.concatenate([stage_l, self._disc_codes[js]])
@@ -342,6 +373,55 @@ class ClearanceModel:
                            np.concatenate([stage_l[prev], stage_l])[order], blk[order], mids,
                            "@mid")
         return out
+
+    def _reuse(self, keys: list[int], pts: FloatArray) -> list[Candidates | None]:
+        """Per stage point, the previous call's rows if they may be reused (see :meth:`rows`),
+        else None; starts this call's cache."""
+        old, self._cache = self._cache, {}
+        h = len(keys)
+        cands: list[Candidates | None] = [None] * h
+        if self.refresh <= 1 or not old:
+            return cands
+        hits = [(k, old[key]) for k, key in enumerate(keys)
+                if k + 1 > self.fresh_stages and key in old]
+        hits = [(k, hit) for k, hit in hits if hit[2] + 1 < self.refresh]
+        if not hits:
+            return cands
+        ks = [k for k, _ in hits]
+        moved = np.max(np.abs(pts[ks] - np.array([hit[0] for _, hit in hits])), axis=1)
+        for (k, (zp, cand, age)), dz in zip(hits, moved.tolist()):
+            if dz <= self.reuse_radius:
+                self._cache[keys[k]] = (zp, cand, age + 1)
+                self.reused += 1
+                cands[k] = cand
+        return cands
+
+    def _labels_from(self, out: ClearanceRows, sel: np.ndarray) -> None:
+        """Labels of the selected pair codes ``sel`` (H, R; -1 none; midpoint rows after the
+        first K columns)."""
+        act = sel >= 0
+        if not act.any():
+            return
+        tab, off = self._label_table(int(sel.max()))
+        flat = tab[(sel + off)[act]].tolist()
+        ends = np.cumsum(act.sum(axis=1)).tolist()
+        for k, (a, b) in enumerate(zip([0] + ends[:-1], ends)):
+            if b > a:
+                out.labels[k] += flat[a:b]
+
+    def _label_table(self, top: int) -> tuple[np.ndarray, np.ndarray]:
+        """(labels of the pair codes 0..L-1 then their midpoint labels, as an object array;
+        the column offsets 0 / L into it), L > top, grown when needed."""
+        hit = self.__dict__.get("_tab")
+        if hit is None or top >= hit[2]:
+            n = self.model.team.n_robots
+            size = min(max(2 * top + 2, 64), self._n_pair_codes + n * n)
+            names = [self._name(c) for c in range(size)]
+            tab = np.array(names + [x + "@mid" for x in names], dtype=object)
+            off = np.zeros(self.rows_per_stage, dtype=np.int64)
+            off[self.k_pairs :] = size
+            hit = self._tab = (tab, off, size)
+        return hit[0], hit[1]
 
     def _stage_map(self, h: int) -> NumericFunction:
         """The stage function (q, dq/dz, [bodies], [discs] of one z) mapped over h points."""
@@ -390,55 +470,37 @@ class ClearanceModel:
                 np.concatenate([c[2] for c in cands]),
                 np.repeat(np.arange(len(cands)), sizes))
 
-    def _reused(self, old: dict, key: int, z: FloatArray, fresh: bool) -> Candidates | None:
-        """The previous call's rows of the point z at time key * 1e-6 [s] if they may be reused
-        (see :meth:`rows`), else None."""
-        if fresh or self.refresh <= 1:
-            return None
-        hit = old.get(key)
-        if hit is None:
-            return None
-        zp, cand, age = hit
-        if age + 1 < self.refresh and float(np.max(np.abs(z - zp))) <= self.reuse_radius:
-            self._cache[key] = (zp, cand, age + 1)
-            self.reused += 1
-            return cand
-        return None
-
     def _query_batch(self, todo: np.ndarray, pts: FloatArray, times: FloatArray,
                      outs: tuple[FloatArray, ...]) -> list[Candidates]:
-        """:meth:`_query` of the stage points ``todo`` in one vectorised world query (``outs``:
-        the stage function's values at every stage point, :meth:`_stage_map`)."""
-        arrays = self._arrays
-        assert arrays is not None
+        """:meth:`_query` of the stage points ``todo`` in one compiled call
+        (:func:`~npd_mpc.geometry.compiled.stage_pairs`; ``outs``: the stage function's values at
+        every stage point, :meth:`_stage_map`)."""
+        from ..geometry import compiled
+
+        w = self._arrays
+        assert w is not None
         h = pts.shape[0]
-        cores, kin, cen = arrays.unpack(outs[2], outs[3], outs[4], h)
-        res = arrays.clearances(None, times[todo], self.cutoff, skip_vertical=True,
-                                bodies=(cores[todo], kin[todo], cen[todo]))
         nz = self.model.n_z
-        if not res.stage.size:
-            return [self._none] * len(todo)
-        jac = outs[1].reshape(-1, h, nz)  # (5N, H, n_z)
-        bounds = np.searchsorted(res.stage, np.arange(len(todo) + 1))
-        n_o = arrays.n_obs
-        n = arrays.n
-        other_code = np.where(res.is_robot_pair,
-                              self._n_pair_codes + arrays.bodies_robot[res.body] * n + res.other,
-                              res.body * n_o + res.other)
-        out: list[Candidates] = []
-        for j, k in enumerate(todo.tolist()):
-            lo, hi = bounds[j], bounds[j + 1]
-            if lo == hi:
-                out.append(self._none)
-                continue
-            g = res.grad_q[lo:hi] @ jac[:, k, :]
-            keep = np.linalg.norm(g, axis=1) > 1e-12
-            if not self.robot_pairs:
-                keep &= ~res.is_robot_pair[lo:hi]
-            idx = np.flatnonzero(keep)
-            gi = g[idx]
-            out.append((res.distance[lo:hi][idx] - gi @ pts[k], gi, other_code[lo:hi][idx]))
-        return out
+        cores, kin, cen = w.unpack(outs[2], outs[3], outs[4], h)
+        jac = np.ascontiguousarray(outs[1].reshape(-1, h, nz).transpose(1, 0, 2))
+        lim = self.cutoff + 1e-9
+        thr, vok = w._thresholds(lim)
+        if w.o_moving.any():
+            oc = np.ascontiguousarray(w.obstacle_cores(times))
+            ocen = w.o_centre0[None] + w.o_vel[None] * times[:, None, None]
+        else:
+            oc, ocen = w.o_static[None], w.o_centre0[None]
+        pu, pv, bu, bv, rsum = w._pair_arrays
+        pairs = bool(w.world.platform_pairs) and pu.size > 0
+        st, c, g, code = compiled.stage_pairs(
+            todo.astype(np.int64), np.ascontiguousarray(cores), w.count, w.r, w.z0, w.z1, w.s,
+            w.kind_code, w.bodies_robot, np.ascontiguousarray(cen), np.ascontiguousarray(kin),
+            jac, pts, oc, w.o_count, w.o_r, w.o_z0, w.o_z1, np.ascontiguousarray(ocen), thr,
+            vok, bu, bv, pairs, lim + rsum, self.cutoff, self._n_pair_codes)
+        cuts = np.searchsorted(st, todo)
+        ends = np.append(cuts[1:], st.size)
+        return [(c[i:j], g[i:j], code[i:j]) if j > i else self._none
+                for i, j in zip(cuts.tolist(), ends.tolist())]
 
     def _query(self, z: FloatArray, t: float, q: FloatArray,
                near: bool) -> Candidates:
@@ -492,13 +554,11 @@ class ClearanceModel:
         if not blocks.size:
             return
         dist = c + np.einsum("pn,pn->p", g, points[blocks])
-        seq = np.arange(blocks.size)
-        order = np.lexsort((seq, dist, blocks))
+        order = np.lexsort((np.arange(blocks.size), dist, blocks))
         bs = blocks[order]
-        first = np.searchsorted(bs, bs, side="left")
-        rank = np.arange(bs.size) - first
-        sel = rank < self.k_pairs
-        o, b, r = order[sel], bs[sel], rank[sel] + col
+        rank = np.arange(bs.size) - np.searchsorted(bs, bs, side="left")
+        keep = rank < self.k_pairs
+        o, b, r = order[keep], bs[keep], rank[keep] + col
         out.distance[b, r] = dist[o]
         out.grad[b, r] = g[o]
         out.offset[b, r] = c[o]  # type: ignore[index]
