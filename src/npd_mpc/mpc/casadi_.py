@@ -16,13 +16,39 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
 
+from ..errors import ConfigurationError
 from ..team import FloatArray
 from .backend import Backend, Subsolution
 from .clearance import ClearanceModel
 from .problem import INF, ClearanceRows, MpcProblem, Reference
 
-__all__ = ["IpoptBackend"]
+__all__ = ["IpoptBackend", "pattern_values", "upper_pattern"]
+
+
+def upper_pattern(m: sp.spmatrix) -> sp.csc_matrix:
+    """The upper triangle of ``m`` (CSC, sorted indices): the pattern of the Hessian values."""
+    u = sp.triu(sp.csc_matrix(m), format="csc")
+    u.sort_indices()
+    return u
+
+
+def pattern_values(m: sp.spmatrix, pattern: sp.csc_matrix) -> FloatArray:
+    """The values of ``m``'s upper triangle at the nonzeros of ``pattern`` (ConfigurationError if
+    ``m`` has a nonzero outside it)."""
+    u = upper_pattern(m)
+    if u.nnz == pattern.nnz and np.array_equal(u.indptr, pattern.indptr) and np.array_equal(
+            u.indices, pattern.indices):
+        return u.data
+    # the same entries in a different storage (explicit zeros dropped, ...): look them up
+    full = sp.csc_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
+                         shape=pattern.shape)
+    if (abs(u) - abs(u).multiply(full)).count_nonzero():
+        raise ConfigurationError(
+            "the cost Hessian has nonzeros outside the pattern fixed when the NLP was built")
+    return np.asarray(u[pattern.indices, np.repeat(np.arange(pattern.shape[1]),
+                                                    np.diff(pattern.indptr))]).ravel()
 
 _OK = {"Solve_Succeeded": "solved", "Solved_To_Acceptable_Level": "inaccurate"}
 _INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
@@ -51,8 +77,15 @@ class IpoptBackend(Backend):
         zs = [w[lay.z(k)] for k in range(h + 1)]
         us = [w[lay.u(k)] for k in range(h)]
         ss = w[lay.s0 :]
-        p_dm = ca.DM(pr.hessian())
-        obj = 0.5 * ca.bilin(p_dm, w, w) + ca.dot(qv, w)
+        # the cost Hessian's nonzeros (upper triangle, the fixed pattern of problem.P) are
+        # parameters: their values may change from solve to solve (see _hessian_values)
+        pu = upper_pattern(pr.P)
+        self._p_pattern = pu
+        pv = ca.SX.sym("pv", pu.nnz)
+        rows = pu.indices
+        cols = np.repeat(np.arange(pu.shape[1]), np.diff(pu.indptr))
+        half = np.where(rows == cols, 0.5, 1.0)
+        obj = ca.dot(pv, ca.DM(half) * w[rows.tolist()] * w[cols.tolist()]) + ca.dot(qv, w)
         rk4 = pr.model.sym["rk4"]
         dyn, xs, rates, clear = [], [], [], []
         for k in range(h):
@@ -86,7 +119,7 @@ class IpoptBackend(Backend):
                 "warm_start_init_point": "no",
             },
         }
-        nlp = {"x": w, "p": ca.vertcat(qv, grad), "f": obj, "g": g}
+        nlp = {"x": w, "p": ca.vertcat(qv, grad, pv), "f": obj, "g": g}
         self.solver = ca.nlpsol("mpc_ipopt", "ipopt", nlp, opts)
         warm = dict(opts)
         warm["ipopt"] = dict(opts["ipopt"])
@@ -105,6 +138,15 @@ class IpoptBackend(Backend):
             [np.zeros(h * nz), np.full(h * n, s.mu), np.tile(-lim, h)]
         )
         self._ubg_fixed = np.concatenate([np.zeros(h * nz), np.full(h * n, INF), np.tile(lim, h)])
+
+    def _hessian_values(self, ref: Reference) -> FloatArray:
+        """The cost Hessian's upper-triangle values for this solve, in the pattern of
+        ``problem.P``: from ``problem.cost_hessian(ref)`` when the problem has one (a cost that
+        changes per solve), else ``problem.P``."""
+        pr = self.problem
+        fn = getattr(pr, "cost_hessian", None)
+        m = fn(ref) if callable(fn) else pr.P
+        return pattern_values(m, self._p_pattern)
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -174,7 +216,7 @@ class IpoptBackend(Backend):
         grad = np.where(rows.active[:, :, None], rows.grad, 0.0)
         lo_c = s.margin + s.sample_backoff - rows.constant(zbar)
         lo_c = np.where(rows.active, lo_c, -INF)
-        p = np.concatenate([pr.q_vector(ref), grad.ravel()])
+        p = np.concatenate([pr.q_vector(ref), grad.ravel(), self._hessian_values(ref)])
         lbx, ubx = self._bounds(z0.copy(), zbar.copy(), ubar)
         lbg = np.concatenate([self._lbg_fixed, lo_c.ravel()])
         ubg = np.concatenate([self._ubg_fixed, np.full(lo_c.size, INF)])

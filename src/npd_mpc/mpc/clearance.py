@@ -287,7 +287,13 @@ class ClearanceModel:
         self._stage_map(int(horizon))
         if self._arrays is not None:
             compiled.warm_up(self.model.n_z)
-        self._label_table(0)
+        n = self.model.team.n_robots
+        self._label_table(self._n_pair_codes + n * n)
+        if self._disc_pairs is not None:
+            _ = self._disc_codes
+        if len(self.world.obstacles):
+            _ = self._near_tables
+        _ = self._none
 
     def rows(self, zz: FloatArray, times: FloatArray) -> ClearanceRows:
         """Rows for the stage intervals of the predicted states ``zz`` (H+1, n_z); ``times`` (H,)
@@ -304,7 +310,7 @@ class ClearanceModel:
         out = ClearanceRows(np.full((h, r), np.inf), np.zeros((h, r, n_z)),
                             np.zeros((h, r), dtype=bool), self.theta)
         out.labels = [[] for _ in range(h)]
-        out.point = np.array(zz, dtype=float)
+        out.point = np.array(zz, dtype=float, order="C")
         out.offset = np.zeros((h, r))
         if self.world is None:
             return out

@@ -37,12 +37,19 @@ __all__ = ["MpcController", "build_mpc_controller", "make_backend"]
 SOLVERS = ("osqp", "ipopt")
 
 
-def make_backend(name: str, problem: MpcProblem, clearance: ClearanceModel) -> Backend:
-    """The backend ``name`` ('osqp' or 'ipopt') for ``problem``."""
+def make_backend(name: str, problem: MpcProblem, clearance: ClearanceModel,
+                 candidates: int = 1) -> Backend:
+    """The backend ``name`` ('osqp' or 'ipopt') for ``problem``; the QP backend solves with
+    ``settings.qp_solver`` (OSQP directly, or another solver through qpsolvers), the NLP backend
+    with ``settings.nlp_method``. ``candidates``: QPs per closed-loop step (shares the budget)."""
     if name == "osqp":
+        if problem.settings.qp_solver != "osqp":
+            from .qpsolvers_ import QpsolversBackend
+
+            return QpsolversBackend(problem, clearance, candidates)
         from .osqp_ import OsqpBackend
 
-        return OsqpBackend(problem, clearance)
+        return OsqpBackend(problem, clearance, candidates)
     if name == "ipopt":
         from .casadi_ import IpoptBackend
 

@@ -1,8 +1,18 @@
 """OSQP backend: sequential QPs with a fixed sparsity pattern, set up once and updated per solve.
 
-OSQP is set up on the first solve; later solves only call ``update(q, l, u, Ax)`` (P is constant)
-and warm-start primal and dual variables from the previous solution shifted by the elapsed stages.
-``adaptive_rho_interval`` is fixed (iteration-based rho adaptation), so runs are deterministic.
+OSQP is set up on the first solve; later solves call ``update(q, l, u, Px, Ax)``: the cost
+Hessian's values may change from solve to solve (a contouring cost's blocks follow the route),
+the constraint matrix's always do, both within the pattern of the first solve (checked; a
+different pattern sets OSQP up again). Primal and dual variables are warm-started from the
+previous solution shifted by the elapsed stages. ``adaptive_rho_interval`` is fixed
+(iteration-based rho adaptation), so runs are deterministic unless the time budget is hit.
+
+Real-time budget: each QP may take at most ``osqp_max_iter`` ADMM iterations and
+:func:`qp_time_limit` seconds of wall time (``qp_budget`` of the solve period, shared by the
+``candidates`` QPs of a closed-loop step). When a solve stops at the budget its iterate is used
+only if its primal residual is within ``10 * osqp_eps`` (the clearance rows are backed off by
+``osqp_eps``, so the plan's clearances hold to that order): status ``inaccurate``; otherwise the
+solve fails and the controller replays its shifted previous plan or stops safely.
 """
 
 from __future__ import annotations
@@ -12,14 +22,16 @@ import time
 
 import numpy as np
 import osqp
+import scipy.sparse as sp
 
 from ..errors import SolverError
 from ..team import FloatArray
 from .backend import Backend, Subsolution
 from .clearance import ClearanceModel
-from .problem import ClearanceRows, MpcProblem, Reference
+from .problem import ClearanceRows, MpcProblem, QpData, Reference
+from .settings import MpcSettings
 
-__all__ = ["OsqpBackend"]
+__all__ = ["OsqpBackend", "qp_time_limit"]
 
 _STATUS = {
     "solved": "solved",
@@ -31,22 +43,47 @@ _STATUS = {
 }
 
 
+def qp_time_limit(settings: MpcSettings, candidates: int = 1) -> float:
+    """Wall-time budget of one QP solve [s]: ``qp_budget`` of the closed-loop solve period
+    (``solve_period``, default the prediction step), shared by ``candidates`` QPs per step."""
+    period = settings.solve_period or settings.step
+    return float(settings.qp_budget) * float(period) / max(int(candidates), 1)
+
+
+def upper_csc(m: sp.spmatrix) -> sp.csc_matrix:
+    """The upper triangle of ``m`` as CSC with sorted indices (``m`` itself if it is one)."""
+    m = m.tocsc() if not sp.isspmatrix_csc(m) else m
+    rows = m.indices
+    cols = np.repeat(np.arange(m.shape[1]), np.diff(m.indptr))
+    if np.all(rows <= cols) and m.has_sorted_indices:
+        return m
+    u = sp.triu(m, format="csc")
+    u.sort_indices()
+    return u
+
+
 class OsqpBackend(Backend):
-    """Sequential quadratic programming with OSQP (one QP per iteration)."""
+    """Sequential quadratic programming with OSQP (one QP per iteration).
+
+    ``candidates``: how many QPs one closed-loop step solves (each with its own backend), which
+    divides the time budget (:func:`qp_time_limit`)."""
 
     name = "osqp"
 
-    def __init__(self, problem: MpcProblem, clearance: ClearanceModel) -> None:
+    def __init__(self, problem: MpcProblem, clearance: ClearanceModel, candidates: int = 1) -> None:
         super().__init__(problem, clearance)
         self._solver: osqp.OSQP | None = None
+        self._pattern: tuple[np.ndarray, ...] | None = None
         self._x: FloatArray | None = None
         self._y: FloatArray | None = None
         s = problem.settings
+        self.time_limit = qp_time_limit(s, candidates)
         self.options = {
             "verbose": False,
             "eps_abs": s.osqp_eps,
             "eps_rel": s.osqp_eps,
             "max_iter": s.osqp_max_iter,
+            "time_limit": self.time_limit,
             "rho": s.osqp_rho,
             "scaling": s.osqp_scaling,
             "adaptive_rho": True,
@@ -55,10 +92,15 @@ class OsqpBackend(Backend):
             "polishing": False,
             "warm_starting": True,
         }
+        #: largest primal residual of an iterate accepted when the budget runs out
+        self.accept_residual = 10.0 * s.osqp_eps
+        #: solves that stopped at the iteration or time budget (accepted or not)
+        self.budget_stops = 0
 
     def reset(self) -> None:
         """Drop the OSQP workspace and warm-start data."""
         self._solver = None
+        self._pattern = None
         self._x = self._y = None
 
     def shift_duals(self, m: int) -> None:
@@ -86,6 +128,63 @@ class OsqpBackend(Backend):
             seg[: stages - mm] = seg[mm:].copy()
             seg[stages - mm :] = seg[stages - 1]
 
+    # ------------------------------------------------------------------ the QP
+    def _load(self, qp: QpData) -> None:
+        """Set OSQP up with ``qp``, or update its vectors and matrix values in place when the
+        sparsity pattern is the one it was set up with."""
+        p = upper_csc(qp.P)
+        a = qp.A if sp.isspmatrix_csc(qp.A) else qp.A.tocsc()
+        pattern = (p.indptr, p.indices, a.indptr, a.indices)
+        if self._solver is not None and self._pattern is not None and all(
+            x.shape == y.shape and np.array_equal(x, y) for x, y in zip(pattern, self._pattern)
+        ):
+            self._solver.update(q=qp.q, l=qp.l, u=qp.u, Px=p.data, Ax=a.data)
+            return
+        if self._solver is not None:  # a new pattern: start over (warm start kept)
+            self._y = None
+        self._solver = osqp.OSQP()
+        self._solver.setup(p, qp.q, a, qp.l, qp.u, **self.options)
+        self._pattern = tuple(np.array(x, copy=True) for x in pattern)
+
+    def solve_qp(self, qp: QpData, x0: FloatArray) -> tuple[str, FloatArray | None, int, float, str]:
+        """Solve ``qp`` from the primal guess ``x0`` (and the stored duals) within the budget:
+        (status, solution or None, iterations, primal residual, detail)."""
+        t_start = time.perf_counter()
+        self._load(qp)
+        solver = self._solver
+        assert solver is not None
+        n_rows = qp.A.shape[0]
+        solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(n_rows))
+        res = solver.solve(raise_error=False)
+        iters = int(res.info.iter)
+        left = self.time_limit - (time.perf_counter() - t_start)
+        if (_STATUS.get(str(res.info.status)) != "solved" and self._y is not None
+                and left > 0.25 * self.time_limit):
+            # stale duals or an adapted rho can stall ADMM: retry once from the primal guess
+            # alone with the initial rho, within what is left of the budget
+            solver.update_settings(rho=self.problem.settings.osqp_rho, time_limit=left)
+            solver.warm_start(x=x0, y=np.zeros(n_rows))
+            res = solver.solve(raise_error=False)
+            solver.update_settings(time_limit=self.time_limit)
+            iters += int(res.info.iter)
+        raw = str(res.info.status)
+        status = _STATUS.get(raw)
+        prim = float(res.info.prim_res)
+        if status is None:  # maximum iterations / time limit / non-convex
+            self.budget_stops += raw in ("maximum iterations reached", "run time limit reached")
+            ok = math.isfinite(prim) and prim <= self.accept_residual
+            status = "inaccurate" if ok else "failed"
+        w = None
+        if status in ("solved", "inaccurate") and res.x is not None and np.all(np.isfinite(res.x)):
+            w = np.asarray(res.x, dtype=float).copy()
+            self._x = w
+            self._y = np.asarray(res.y, dtype=float).copy()
+        elif status in ("solved", "inaccurate"):
+            status = "failed"
+        if status not in ("solved", "inaccurate"):
+            self._y = None
+        return status, w, iters, prim, f"OSQP: {raw}"
+
     def _subproblem(
         self,
         z0: FloatArray,
@@ -102,44 +201,14 @@ class OsqpBackend(Backend):
         qp = pr.qp(z0, zbar, ubar, ref, rows, backoff=s.sample_backoff + s.osqp_eps)
         timing["linearise"] += time.perf_counter() - t
         t = time.perf_counter()
-        x0 = pr.layout.join(zbar, ubar)
         try:
-            if self._solver is None:
-                self._solver = osqp.OSQP()
-                self._solver.setup(qp.P, qp.q, qp.A, qp.l, qp.u, **self.options)
-            else:
-                self._solver.update(q=qp.q, l=qp.l, u=qp.u, Ax=qp.A.data)
-            if self._y is not None:
-                self._solver.warm_start(x=x0, y=self._y)
-            else:
-                self._solver.warm_start(x=x0, y=np.zeros(pr.n_rows))
-            res = self._solver.solve(raise_error=False)
-            if _STATUS.get(str(res.info.status)) != "solved" and self._y is not None:
-                # stale duals or an adapted rho can stall ADMM: retry once from the primal guess
-                # alone with the initial rho
-                self._solver.update_settings(rho=pr.settings.osqp_rho)
-                self._solver.warm_start(x=x0, y=np.zeros(pr.n_rows))
-                res = self._solver.solve(raise_error=False)
+            status, w, iters, prim, detail = self.solve_qp(qp, pr.layout.join(zbar, ubar))
         except Exception as e:  # OSQP raises ValueError on non-finite data
             timing["solve"] += time.perf_counter() - t
             self.reset()
             return Subsolution("failed", None, 0, math.inf, f"OSQP error: {e}")
         timing["solve"] += time.perf_counter() - t
-        raw = str(res.info.status)
-        status = _STATUS.get(raw)
-        prim = float(res.info.prim_res)
-        if status is None:  # maximum iterations / time limit / non-convex
-            status = "inaccurate" if math.isfinite(prim) and prim < 1e-3 else "failed"
-        w = None
-        if status in ("solved", "inaccurate") and res.x is not None and np.all(np.isfinite(res.x)):
-            w = np.asarray(res.x, dtype=float).copy()
-            self._x = w
-            self._y = np.asarray(res.y, dtype=float).copy()
-        elif status in ("solved", "inaccurate"):
-            status = "failed"
-        if status not in ("solved", "inaccurate"):
-            self._y = None
-        return Subsolution(status, w, int(res.info.iter), prim, f"OSQP: {raw}")
+        return Subsolution(status, w, iters, prim, detail)
 
 
 def check_osqp() -> None:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 __all__ = ["MpcSettings"]
 
@@ -215,6 +215,41 @@ class MpcSettings(BaseModel):
         description="Seed of randomised choices. The MPC makes none (runs are deterministic); "
         "kept so batch tools can record one per run.",
     )
+
+    # --- solver choice and real-time budget (issue #11) ---------------------------------------
+    qp_solver: str = Field(
+        default="osqp",
+        description="QP solver of the QP backend (solver 'osqp'): 'osqp' talks to OSQP directly "
+        "(set up once, updated in place, warm-started: the real-time path); any other name is "
+        "solved through qpsolvers, e.g. 'piqp', 'clarabel', 'proxqp', 'highs', 'daqp' "
+        "(installed with the 'qp' extra; see npd_mpc.mpc.qpsolvers_.available()).",
+    )
+    qp_budget: float = Field(
+        default=1.0,
+        gt=0.0,
+        le=10.0,
+        description="Wall time the QP solves of one closed-loop step may take together, as a "
+        "fraction of the solve period (solve_period, default step): by default a step's QPs "
+        "never take longer than the period; each of a step's candidate QPs gets an equal share "
+        "as OSQP's time limit (wall clock: hit only on a loaded machine or a hard QP, where "
+        "runs then depend on the machine). A solve stopped by it (or by "
+        "osqp_max_iter) keeps its iterate only if the constraints hold to 10 osqp_eps, else "
+        "the controller falls back to its shifted plan or a safe stop.",
+    )
+    nlp_method: Literal["ipopt", "sqp-rti", "fatrop"] = Field(
+        default="ipopt",
+        description="Method of the NLP backend (solver 'ipopt'): 'ipopt' (interior point to "
+        "convergence), 'sqp-rti' (CasADi sqpmethod, one Gauss-Newton SQP iteration per solve "
+        "with the stage-structured QP solved by HPIPM: the real-time iteration), 'fatrop' "
+        "(the stage-structured interior-point solver, to convergence). Same problem.",
+    )
+
+    @field_validator("qp_solver")
+    @classmethod
+    def _known_qp_solver(cls, name: str) -> str:
+        from .qpsolvers_ import check_qp_solver
+
+        return check_qp_solver(name)
 
     @model_validator(mode="after")
     def _check(self) -> MpcSettings:

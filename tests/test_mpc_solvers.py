@@ -1,0 +1,197 @@
+"""The QP and NLP backends as solvers (issue #11): a cost Hessian whose values change from solve
+to solve within the fixed pattern, the per-solve budget, QP solvers through qpsolvers.
+
+References are independent of the solvers: equality-constrained QPs solved as one dense KKT
+system (numpy), and for the NLP the same problem with the changed Hessian built in from the
+start. Tolerances: OSQP at eps 1e-9 with polishing reaches 1e-7 on these; IPOPT 1e-6.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+
+from npd_mpc.errors import ConfigurationError
+from npd_mpc.mpc import MpcSettings
+from npd_mpc.mpc.clearance import ClearanceModel
+from npd_mpc.mpc.controller import MpcController, make_backend
+from npd_mpc.mpc.osqp_ import OsqpBackend, qp_time_limit
+from npd_mpc.mpc.problem import MpcProblem, QpData
+from npd_mpc.mpc.qpsolvers_ import check_qp_solver, to_qpsolvers
+from npd_mpc.reduced import ReducedModel
+from npd_mpc.scenario import load_scenario
+
+
+def _problem(**settings) -> tuple[MpcProblem, ClearanceModel, np.ndarray]:
+    sc = load_scenario("bench-standard")
+    st = sc.strategy.model_copy(update=settings)
+    team = sc.build_team()
+    model, z0 = ReducedModel.from_q(team, sc.q0_array())
+    pr = MpcProblem(model, st, horizon=6)
+    cm = ClearanceModel(sc.build_world(team), model, st.pairs_per_stage, st.cutoff,
+                        midpoints=st.midpoints, margin=st.margin)
+    return pr, cm, z0
+
+
+def _equality_qp(rng: np.random.Generator, n: int, m: int, pattern: np.ndarray) -> QpData:
+    """min 1/2 w'Pw + q'w s.t. A w = b, with P positive definite on the given upper-triangle
+    pattern (values random), the first n rows of A the identity with infinite bounds."""
+    iu, ju = np.nonzero(np.triu(pattern))
+    vals = np.where(iu == ju, rng.uniform(2.0, 4.0, iu.size) + n, rng.uniform(-1.0, 1.0, iu.size))
+    p = sp.csc_matrix((vals, (iu, ju)), shape=(n, n))
+    p.sort_indices()
+    eq = sp.csc_matrix(rng.standard_normal((m, n)) * (rng.uniform(size=(m, n)) < 0.4))
+    a = sp.vstack([sp.identity(n), eq], format="csc")
+    a.sort_indices()
+    b = rng.standard_normal(m)
+    lo = np.concatenate([np.full(n, -1e20), b])
+    hi = np.concatenate([np.full(n, 1e20), b])
+    return QpData(p, rng.standard_normal(n), a, lo, hi, {"box": slice(0, n)})
+
+
+def _kkt(qp: QpData, n: int) -> np.ndarray:
+    """The exact solution of an equality-constrained QP of :func:`_equality_qp`."""
+    p = qp.P.toarray()
+    full = p + p.T - np.diag(np.diag(p))
+    eq = qp.A.toarray()[n:]
+    m = eq.shape[0]
+    kkt = np.block([[full, eq.T], [eq, np.zeros((m, m))]])
+    return np.linalg.solve(kkt, np.concatenate([-qp.q, qp.l[n:]]))[:n]
+
+
+def test_osqp_updates_hessian_values_within_the_pattern() -> None:
+    """Several QPs on one backend: new P and A values in the same pattern are updated in place
+    (no new setup) and solved as if set up afresh; a new pattern sets OSQP up again."""
+    pr, cm, _ = _problem(osqp_eps=1e-10, osqp_max_iter=20000)
+    be = OsqpBackend(pr, cm)
+    be.options.update(polishing=True)
+    rng = np.random.default_rng(0)
+    n, m = 12, 5
+    pattern = (rng.uniform(size=(n, n)) < 0.3) | np.eye(n, dtype=bool)
+    pattern = pattern | pattern.T
+    solvers = []
+    for k in range(3):
+        qp = _equality_qp(rng, n, m, pattern)
+        # the same pattern, other values: the equality rows keep their pattern too
+        if k:
+            qp.A = sp.csc_matrix((qp0.A.data * rng.uniform(0.5, 1.5, qp0.A.nnz),
+                                  qp0.A.indices, qp0.A.indptr), shape=qp0.A.shape)
+        else:
+            qp0 = qp
+        status, w, _, _, _ = be.solve_qp(qp, np.zeros(n))
+        assert status == "solved"
+        np.testing.assert_allclose(w, _kkt(qp, n), atol=1e-7)
+        solvers.append(be._solver)
+    assert solvers[0] is solvers[1] is solvers[2]  # updated in place, never set up again
+    other = pattern.copy()
+    other[0, n - 1] = other[n - 1, 0] = not pattern[0, n - 1]
+    qp = _equality_qp(rng, n, m, other)
+    status, w, _, _, _ = be.solve_qp(qp, np.zeros(n))
+    assert status == "solved" and be._solver is not solvers[0]
+    np.testing.assert_allclose(w, _kkt(qp, n), atol=1e-7)
+
+
+def test_ipopt_takes_the_hessian_values_per_solve() -> None:
+    """The NLP's Hessian values are parameters: a problem whose cost_hessian() returns other
+    values (same pattern) gives the solution of the NLP built with those values."""
+    pr, cm, z0 = _problem(w_internal=0.1)
+    pr2, cm2, _ = _problem(w_internal=2.0)  # the same pattern and linear term, other values
+    assert np.array_equal(pr.P.indices, pr2.P.indices)
+    ref = pr.reference(z0, [1.0, 0.0])
+    ref.phi_ref = ref.phi_ref + 0.3  # turn the platforms: the internal modes' weight matters
+    np.testing.assert_array_equal(pr.q_vector(ref), pr2.q_vector(ref))
+    ubar = np.zeros((pr.horizon, pr.model.n_u))
+    ubar[:, 0] = 1.0
+    zbar = pr.rollout(z0, ubar)
+    a = make_backend("ipopt", pr, cm)
+    pr.cost_hessian = lambda _ref: pr2.P  # type: ignore[attr-defined]
+    got = a.solve(z0, 0.0, ref, zbar, ubar)
+    want = make_backend("ipopt", pr2, cm2).solve(z0, 0.0, ref, zbar, ubar)
+    plain = make_backend("ipopt", _problem(w_internal=0.1)[0], cm).solve(z0, 0.0, ref, zbar, ubar)
+    assert got.ok and want.ok and plain.ok
+    np.testing.assert_allclose(got.u, want.u, atol=1e-6)
+    assert np.max(np.abs(plain.u - want.u)) > 1e-3  # the values did change the solution
+
+
+def test_budget_stops_fall_back_or_keep_a_feasible_iterate() -> None:
+    """A QP that needs more ADMM iterations than allowed ends at the budget: its iterate is kept
+    only if the constraints hold to 10 eps ('inaccurate'), else the solve fails."""
+    pr, cm, z0 = _problem(osqp_max_iter=10, osqp_eps=1e-7)
+    be = OsqpBackend(pr, cm)
+    rng = np.random.default_rng(1)
+    n = 12
+    pattern = np.eye(n, dtype=bool) | (rng.uniform(size=(n, n)) < 0.3)
+    qp = _equality_qp(rng, n, 5, pattern | pattern.T)
+    status, w, iters, res, detail = be.solve_qp(qp, np.zeros(n))
+    assert iters == 10 and "maximum iterations" in detail and be.budget_stops == 1
+    assert res > be.accept_residual and status == "failed" and w is None
+    # a looser tolerance, from near the solution: the constraints hold, the iterate is kept
+    pr, cm, z0 = _problem(osqp_max_iter=10, osqp_eps=1e-3)
+    be = OsqpBackend(pr, cm)
+    status, w, iters, res, detail = be.solve_qp(qp, _kkt(qp, n) + 1e-4)
+    assert res <= be.accept_residual and w is not None and status in ("solved", "inaccurate")
+
+
+def test_time_limit_from_the_solve_period_and_candidates() -> None:
+    st = MpcSettings(step=0.1, qp_budget=0.5)
+    assert qp_time_limit(st) == pytest.approx(0.05)
+    assert qp_time_limit(st, candidates=2) == pytest.approx(0.025)
+    assert qp_time_limit(st.model_copy(update={"solve_period": 0.2})) == pytest.approx(0.1)
+
+
+def test_infeasible_start_ends_within_the_budget() -> None:
+    """thesis-swing starts with X_1 = -0.745 m < mu: every QP is infeasible. Each solve stops at
+    the iteration cap or the time budget (not at OSQP's detection after thousands of iterations)
+    and the controller falls back, then stops safely."""
+    sc = load_scenario("thesis-swing").with_strategy("mpc-osqp")
+    st = sc.strategy.model_copy(update={"osqp_max_iter": 200})
+    team = sc.build_team()
+    ctrl = MpcController(team, st, sc.build_world(team), sc.command_velocity())
+    q = sc.q0_array()
+    for k in range(4):
+        ctrl(0.1 * k, q)
+    assert all(r["iterations"] <= 2 * st.osqp_max_iter for r in ctrl.results)
+    assert ctrl.failures and ctrl.fallbacks["safe_stop"] >= 1
+
+
+def test_qpsolvers_form_of_the_qp_is_the_same_problem() -> None:
+    """to_qpsolvers: bounds from the identity rows, equalities, one-sided rows; solved by the
+    OSQP that qpsolvers drives (always installed) it gives the dense KKT solution."""
+    import qpsolvers
+
+    rng = np.random.default_rng(3)
+    n = 10
+    pattern = np.eye(n, dtype=bool) | (rng.uniform(size=(n, n)) < 0.3)
+    qp = _equality_qp(rng, n, 4, pattern | pattern.T)
+    prob = to_qpsolvers(qp, n)
+    assert prob.A.shape == (4, n) and prob.G is None and np.all(np.isinf(prob.lb))
+    sol = qpsolvers.solve_problem(prob, solver="osqp", eps_abs=1e-10, eps_rel=1e-10,
+                                  max_iter=50000, polishing=True)
+    np.testing.assert_allclose(sol.x, _kkt(qp, n), atol=1e-6)
+    # a one-sided row and a finite bound become G rows and bounds
+    qp.l[0], qp.u[1] = -0.5, 0.25
+    qp.A = sp.vstack([qp.A, sp.csc_matrix(np.ones((1, n)))], format="csc")
+    qp.l, qp.u = np.append(qp.l, -1e20), np.append(qp.u, 3.0)
+    prob = to_qpsolvers(qp, n)
+    assert prob.G.shape == (1, n) and prob.h[0] == 3.0
+    assert prob.lb[0] == -0.5 and prob.ub[1] == 0.25
+
+
+def test_unknown_or_missing_qp_solver_is_a_clear_error() -> None:
+    assert check_qp_solver("osqp") == "osqp"
+    with pytest.raises(ValueError, match="unknown QP solver 'nosuch'"):
+        check_qp_solver("nosuch")
+    with pytest.raises(ValueError, match="qp_solver"):
+        MpcSettings(qp_solver="nosuch")
+    import qpsolvers
+
+    missing = [s for s in ("gurobi", "mosek", "qpoases", "hpipm") if s not in
+               qpsolvers.available_solvers]
+    if missing:
+        with pytest.raises(ValueError, match="not installed: pip install"):
+            check_qp_solver(missing[0])
+    pr, cm, _ = _problem()
+    pr.settings = pr.settings.model_copy(update={"qp_solver": "nosuch"})  # bypasses validation
+    with pytest.raises(ConfigurationError, match="unknown QP solver"):
+        make_backend("osqp", pr, cm)
