@@ -24,7 +24,7 @@ from .backend import Backend, Subsolution
 from .clearance import ClearanceModel
 from .problem import INF, ClearanceRows, MpcProblem, Reference
 
-__all__ = ["IpoptBackend", "pattern_values", "upper_pattern"]
+__all__ = ["IpoptBackend", "nlp_bounds", "pattern_values", "upper_pattern"]
 
 
 def upper_pattern(m: sp.spmatrix) -> sp.csc_matrix:
@@ -180,25 +180,7 @@ class IpoptBackend(Backend):
     def _bounds(
         self, z0: FloatArray, zbar: FloatArray, ubar: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        pr = self.problem
-        s = pr.settings
-        lay = pr.layout
-        tr = max(s.trust_region, 1e-6)
-        zlo, zhi = zbar - tr, zbar + tr
-        for i in range(pr.n):
-            a, b = 3 + 3 * i, 4 + 3 * i
-            zlo[1:, a] = np.maximum(zlo[1:, a], s.alpha_limits[0])
-            zhi[1:, a] = np.minimum(zhi[1:, a], s.alpha_limits[1])
-            zlo[1:, b] = np.maximum(zlo[1:, b], s.beta_limits[0])
-            zhi[1:, b] = np.minimum(zhi[1:, b], s.beta_limits[1])
-        zhi = np.maximum(zhi, zlo)
-        zlo[0] = zhi[0] = z0
-        ulim = np.concatenate([[s.u_max, s.u_max], np.full(lay.n_u - 2, s.u_internal_max)])
-        lbx = np.concatenate([zlo.ravel(), np.tile(-ulim, lay.horizon), np.zeros(lay.horizon * lay.k_pairs)])
-        ubx = np.concatenate(
-            [zhi.ravel(), np.tile(ulim, lay.horizon), np.full(lay.horizon * lay.k_pairs, INF)]
-        )
-        return lbx, ubx
+        return nlp_bounds(self.problem, z0, zbar, ubar)
 
     def _subproblem(
         self,
@@ -265,3 +247,28 @@ class IpoptBackend(Backend):
         self.reset()
         return Subsolution("failed" if status != "infeasible" else status, None, iters, viol,
                            f"IPOPT: {raw}")
+
+
+def nlp_bounds(pr: MpcProblem, z0: FloatArray, zbar: FloatArray,
+               ubar: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Variable bounds (layout order) of the NLP: the trust region around ``zbar`` intersected
+    with the joint limits, z_0 fixed, input bounds, slacks >= 0."""
+    s = pr.settings
+    lay = pr.layout
+    zbar = np.array(zbar, dtype=float)
+    tr = max(s.trust_region, 1e-6)
+    zlo, zhi = zbar - tr, zbar + tr
+    for i in range(pr.n):
+        a, b = 3 + 3 * i, 4 + 3 * i
+        zlo[1:, a] = np.maximum(zlo[1:, a], s.alpha_limits[0])
+        zhi[1:, a] = np.minimum(zhi[1:, a], s.alpha_limits[1])
+        zlo[1:, b] = np.maximum(zlo[1:, b], s.beta_limits[0])
+        zhi[1:, b] = np.minimum(zhi[1:, b], s.beta_limits[1])
+    zhi = np.maximum(zhi, zlo)
+    zlo[0] = zhi[0] = z0
+    ulim = np.concatenate([[s.u_max, s.u_max], np.full(lay.n_u - 2, s.u_internal_max)])
+    lbx = np.concatenate([zlo.ravel(), np.tile(-ulim, lay.horizon),
+                          np.zeros(lay.horizon * lay.k_pairs)])
+    ubx = np.concatenate([zhi.ravel(), np.tile(ulim, lay.horizon),
+                          np.full(lay.horizon * lay.k_pairs, INF)])
+    return lbx, ubx

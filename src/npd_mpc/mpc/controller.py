@@ -51,6 +51,10 @@ def make_backend(name: str, problem: MpcProblem, clearance: ClearanceModel,
 
         return OsqpBackend(problem, clearance, candidates)
     if name == "ipopt":
+        if problem.settings.nlp_method != "ipopt":
+            from .structured import StructuredNlpBackend
+
+            return StructuredNlpBackend(problem, clearance)
         from .casadi_ import IpoptBackend
 
         return IpoptBackend(problem, clearance)
