@@ -3,17 +3,25 @@
 Usage (from the repository root; do-mpc is the optional ``bench`` extra)::
 
     .venv/bin/pip install -e '.[bench]'
-    .venv/bin/python benchmarks/bench_mpc.py                  # osqp, ipopt, do-mpc, 60 steps
+    .venv/bin/python benchmarks/bench_mpc.py                  # osqp, ipopt, ipopt:sqp-rti, do-mpc
     .venv/bin/python benchmarks/bench_mpc.py --scaling        # + step time vs N and horizon
+    .venv/bin/python benchmarks/bench_mpc.py --clock cpu      # CPU time of the main thread
     .venv/bin/python benchmarks/bench_mpc.py --out results/bench_mpc.md
+
+Backends: ``osqp`` (the QP backend, OSQP direct), ``osqp:NAME`` (the QP backend with qp_solver
+NAME through qpsolvers), ``ipopt`` (the NLP backend, IPOPT), ``ipopt:sqp-rti`` / ``ipopt:fatrop``
+(nlp_method), ``do-mpc``. ``--clock cpu`` times with the main thread's CPU clock instead of the
+wall clock (both for this package's steps and do-mpc's), which a loaded machine disturbs less.
 
 Every backend runs the same closed loop: 60 control steps of 0.1 s, the full 5N model as the plant
 (RK4 at 0.01 s), the MPC predicting with the reduced model over 20 x 0.1 s. For do-mpc the
 problem is written the way its users would: the reduced model as a do-mpc ``Model``, the stage
 cost as ``lterm``, X_i >= mu and |platform_i(z) - c| - (r_o + r_p) >= 0 as nonlinear constraints
 (the clearance soft, with do-mpc's own slack penalty), IPOPT with do-mpc's default collocation.
-Printed: per-step solve time median / p95 / max [ms], closed-loop min clearance [m] and max grasp
-error [m], and each backend's median relative to do-mpc's.
+Printed: per-step time (the whole MPC step: references, rollout, clearance rows, linearisation,
+solve) median / p95 / max [ms] and their ratios, closed-loop min clearance [m] and max grasp error
+[m], each backend's median relative to do-mpc's, and the split of a step (clearance rows /
+linearisation / solver / other, medians).
 """
 
 from __future__ import annotations
@@ -134,6 +142,8 @@ def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
     clearance and grasp error."""
     ms = np.concatenate([r["times_ms"] for r in runs])
     out = dict(runs[0])
+    if runs[0]["split"]:
+        out["split"] = {k: float(np.median([r["split"][k] for r in runs])) for k in runs[0]["split"]}
     out.update(
         steps=int(ms.size), median_ms=float(np.median(ms)), p95_ms=float(np.percentile(ms, 95)),
         max_ms=float(ms.max()), min_clearance=min(r["min_clearance"] for r in runs),
@@ -143,6 +153,16 @@ def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
+def _settings(scenario: Scenario, backend: str) -> tuple[str, MpcSettings]:
+    """(solver, settings) of a backend name such as 'osqp', 'osqp:piqp', 'ipopt:sqp-rti'."""
+    solver, _, variant = backend.partition(":")
+    st: MpcSettings = scenario.strategy  # type: ignore[assignment]
+    if variant:
+        key = "qp_solver" if solver == "osqp" else "nlp_method"
+        st = MpcSettings.model_validate({**st.model_dump(), key: variant})
+    return solver, st
+
+
 def run(scenario: Scenario, backend: str, steps: int) -> dict[str, Any]:
     """Closed loop of ``steps`` control periods with ``backend``; returns the figures."""
     team = scenario.build_team()
@@ -150,17 +170,22 @@ def run(scenario: Scenario, backend: str, steps: int) -> dict[str, Any]:
     if backend == "do-mpc":
         ctrl: Any = DoMpcController(scenario)
     else:
-        ctrl = MpcController(
-            team, scenario.strategy, world, scenario.command_velocity(), solver=backend  # type: ignore[arg-type]
-        )
+        solver, st = _settings(scenario, backend)
+        ctrl = MpcController(team, st, world, scenario.command_velocity(), solver=solver)
     res = simulate(team, scenario.q0_array(), ctrl, steps * scenario.control_period,
                    dt=scenario.dt, control_period=scenario.control_period, world=world)
     out = ctrl.summary()
+    split = {}
     if backend == "do-mpc":
         times = np.array(ctrl.times) * 1e3
     else:
         times = np.array([r["solve_ms"] for r in ctrl.results])
+        parts = {k: np.array([r[f"t_{k}_ms"] for r in ctrl.results])
+                 for k in ("clearance", "linearise", "solve")}
+        parts["other"] = times - sum(parts.values())
+        split = {k: float(np.median(v)) for k, v in parts.items()}
     return {
+        "split": split,
         "times_ms": times,
         "backend": backend,
         "status": res.status,
@@ -197,16 +222,29 @@ def ring_scenario(base: Scenario, n: int, horizon: int) -> Scenario:
 
 
 def table(rows: list[dict[str, Any]], ref: float | None) -> str:
-    head = ("| backend | steps | median [ms] | p95 [ms] | max [ms] | x median / do-mpc | "
-            "min clearance [m] | max grasp error [m] | failures | status |")
-    lines = [head, "|" + "---|" * 10]
+    head = ("| backend | steps | median [ms] | p95 [ms] | max [ms] | p95 / median | max / median "
+            "| median / do-mpc | min clearance [m] | max grasp error [m] | failures | status |")
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         ratio = f"{r['median_ms'] / ref:.3f}" if ref else "-"
         lines.append(
             f"| {r['backend']} | {r['steps']} | {r['median_ms']:.2f} | {r['p95_ms']:.2f} | "
-            f"{r['max_ms']:.2f} | {ratio} | {r['min_clearance']:.5f} | {r['grasp_error']:.2e} | "
-            f"{r['failures']} | {r['status']} |"
+            f"{r['max_ms']:.2f} | {r['p95_ms'] / r['median_ms']:.2f} | "
+            f"{r['max_ms'] / r['median_ms']:.2f} | {ratio} | {r['min_clearance']:.5f} | "
+            f"{r['grasp_error']:.2e} | {r['failures']} | {r['status']} |"
         )
+    return "\n".join(lines)
+
+
+def split_table(rows: list[dict[str, Any]]) -> str:
+    """Where a step goes (medians over the steps of each part, so they need not add up)."""
+    lines = ["| backend | clearance rows [ms] | linearisation [ms] | solver [ms] | other [ms] |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        sp = r.get("split")
+        if sp:
+            lines.append(f"| {r['backend']} | {sp['clearance']:.2f} | {sp['linearise']:.2f} | "
+                         f"{sp['solve']:.2f} | {sp['other']:.2f} |")
     return "\n".join(lines)
 
 
@@ -216,10 +254,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--repeat", type=int, default=3,
                     help="closed-loop runs per backend, interleaved (statistics pool all steps)")
-    ap.add_argument("--backends", nargs="+", default=["osqp", "ipopt", "do-mpc"])
+    ap.add_argument("--backends", nargs="+", default=["osqp", "ipopt", "ipopt:sqp-rti", "do-mpc"])
+    ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
+                    help="time steps with the wall clock or the main thread's CPU clock")
     ap.add_argument("--scaling", action="store_true", help="also time N = 3, 6, 12 and H = 10, 20, 40")
     ap.add_argument("--out", help="also write the tables as Markdown to this file")
     args = ap.parse_args(argv)
+    if args.clock == "cpu":  # every step timer in this process reads time.perf_counter
+        time.perf_counter = time.thread_time  # type: ignore[assignment]
     sc = load_scenario(args.scenario)
     machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, " \
               f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
@@ -243,8 +285,9 @@ def main(argv: list[str] | None = None) -> int:
     ref = next((r["median_ms"] for r in rows if r["backend"] == "do-mpc"), None)
     cmd = "benchmarks/bench_mpc.py " + " ".join(argv if argv is not None else sys.argv[1:])
     text = [f"# MPC benchmark ({sc.name}, {args.steps} closed-loop steps x {args.repeat} runs)",
-            "", f"Machine: {machine}", "", f"Command: `.venv/bin/python {cmd.strip()}`", "",
-            table(rows, ref)]
+            "", f"Machine: {machine}; clock: {args.clock}", "",
+            f"Command: `.venv/bin/python {cmd.strip()}`", "", table(rows, ref), "",
+            "Where a step goes (medians):", "", split_table(rows)]
     if args.scaling:
         srows = []
         for n, h in [(3, 20), (6, 20), (12, 20), (3, 10), (3, 40)]:
@@ -255,7 +298,13 @@ def main(argv: list[str] | None = None) -> int:
                 srows.append(r)
                 print(f"  {r['backend']}: median {r['median_ms']:.2f} ms", flush=True)
         text += ["", "## Step time against N and horizon (ring formations, 30 steps)", "",
-                 table(srows, None)]
+                 table(srows, None), "", split_table(srows)]
+        for b in [b for b in args.backends if b != "do-mpc"]:
+            med = {r["backend"].split(" ")[-1]: r["median_ms"] for r in srows
+                   if r["backend"].startswith(b + " N=3")}
+            if {"H=10", "H=20", "H=40"} <= med.keys():
+                text += ["", f"{b}: median step H = 10 -> 20 -> 40: x{med['H=20'] / med['H=10']:.2f}"
+                         f", x{med['H=40'] / med['H=20']:.2f} per doubling"]
     out = "\n".join(text) + "\n"
     print(out)
     if args.out:

@@ -23,12 +23,12 @@ from npd_mpc.reduced import ReducedModel
 from npd_mpc.scenario import load_scenario
 
 
-def _problem(**settings) -> tuple[MpcProblem, ClearanceModel, np.ndarray]:
+def _problem(horizon: int = 6, **settings) -> tuple[MpcProblem, ClearanceModel, np.ndarray]:
     sc = load_scenario("bench-standard")
     st = sc.strategy.model_copy(update=settings)
     team = sc.build_team()
     model, z0 = ReducedModel.from_q(team, sc.q0_array())
-    pr = MpcProblem(model, st, horizon=6)
+    pr = MpcProblem(model, st, horizon=horizon)
     cm = ClearanceModel(sc.build_world(team), model, st.pairs_per_stage, st.cutoff,
                         midpoints=st.midpoints, margin=st.margin)
     return pr, cm, z0
@@ -71,14 +71,12 @@ def test_osqp_updates_hessian_values_within_the_pattern() -> None:
     pattern = (rng.uniform(size=(n, n)) < 0.3) | np.eye(n, dtype=bool)
     pattern = pattern | pattern.T
     solvers = []
+    first = _equality_qp(rng, n, m, pattern)
     for k in range(3):
-        qp = _equality_qp(rng, n, m, pattern)
+        qp = first if k == 0 else _equality_qp(rng, n, m, pattern)
         # the same pattern, other values: the equality rows keep their pattern too
-        if k:
-            qp.A = sp.csc_matrix((qp0.A.data * rng.uniform(0.5, 1.5, qp0.A.nnz),
-                                  qp0.A.indices, qp0.A.indptr), shape=qp0.A.shape)
-        else:
-            qp0 = qp
+        qp.A = sp.csc_matrix((first.A.data * rng.uniform(0.5, 1.5, first.A.nnz),
+                              first.A.indices, first.A.indptr), shape=first.A.shape)
         status, w, _, _, _ = be.solve_qp(qp, np.zeros(n))
         assert status == "solved"
         np.testing.assert_allclose(w, _kkt(qp, n), atol=1e-7)
@@ -195,3 +193,47 @@ def test_unknown_or_missing_qp_solver_is_a_clear_error() -> None:
     pr.settings = pr.settings.model_copy(update={"qp_solver": "nosuch"})  # bypasses validation
     with pytest.raises(ConfigurationError, match="unknown QP solver"):
         make_backend("osqp", pr, cm)
+
+
+def _near_obstacle() -> tuple[MpcProblem, ClearanceModel, np.ndarray, object, np.ndarray,
+                              np.ndarray]:
+    """bench-standard's problem (horizon 12) at a state where the obstacle's rows are active."""
+    pr, cm, z0 = _problem(horizon=12)
+    z0 = z0.copy()
+    z0[0] += 1.9  # the obstacle at x = 3 is within the horizon
+    ref = pr.reference(z0, [1.0, 0.0])
+    ubar = np.zeros((pr.horizon, pr.model.n_u))
+    ubar[:, 0] = 1.0
+    return pr, cm, z0, ref, pr.rollout(z0, ubar), ubar
+
+
+def test_sqp_rti_step_is_the_qp_solution() -> None:
+    """nlp_method 'sqp-rti' (sqpmethod, one Gauss-Newton iteration, HPIPM on the stage-structured
+    form) takes the step of the QP the OSQP backend solves: the same linearisation, cost and
+    clearance rows (OSQP at 1e-9 with polishing as the reference)."""
+    pr, cm, z0, ref, zbar, ubar = _near_obstacle()
+    rows = cm.rows(zbar, pr.stage_times[1:])
+    assert rows.active.any()
+    rti = make_backend("ipopt", MpcProblem(pr.model, pr.settings.model_copy(
+        update={"nlp_method": "sqp-rti"}), horizon=12), cm)
+    qp = OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
+        update={"osqp_eps": 1e-9, "osqp_max_iter": 100000}), horizon=12), cm)
+    qp.options.update(polishing=True)
+    a = rti.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
+    b = qp.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
+    assert a.ok and b.ok and a.sqp_iterations == b.sqp_iterations == 1
+    np.testing.assert_allclose(a.u, b.u, atol=1e-4)
+    np.testing.assert_allclose(a.z, b.z, atol=1e-4)
+
+
+def test_fatrop_solves_the_ipopt_nlp() -> None:
+    """nlp_method 'fatrop' (the stage-structured NLP) converges to IPOPT's solution."""
+    pr, cm, z0, ref, zbar, ubar = _near_obstacle()
+    fat = make_backend("ipopt", MpcProblem(pr.model, pr.settings.model_copy(
+        update={"nlp_method": "fatrop"}), horizon=12), cm)
+    ipo = make_backend("ipopt", pr, cm)
+    a = fat.solve(z0, 0.0, ref, zbar, ubar)
+    b = ipo.solve(z0, 0.0, ref, zbar, ubar)
+    assert a.ok and b.ok
+    np.testing.assert_allclose(a.u, b.u, atol=1e-4)
+    assert a.cost == pytest.approx(b.cost, abs=1e-4)  # both to tolerance 1e-6

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+_nb: Any
 try:  # pragma: no cover - exercised by the environment
     import numba as _nb
 
