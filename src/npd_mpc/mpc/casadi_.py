@@ -59,8 +59,14 @@ class IpoptBackend(Backend):
 
     name = "ipopt"
 
-    def __init__(self, problem: MpcProblem, clearance: ClearanceModel) -> None:
+    def __init__(self, problem: MpcProblem, clearance: ClearanceModel, candidates: int = 1,
+                 realtime: bool = True) -> None:
         super().__init__(problem, clearance)
+        from .osqp_ import qp_time_limit
+
+        #: wall-time cap of one NLP solve [s] in closed loop: ten times the QP backend's budget,
+        #: a safety net against runaway solves (an infeasible start took seconds per step)
+        self.time_limit = 10 * qp_time_limit(problem.settings, candidates) if realtime else None
         self._build()
         self._x: FloatArray | None = None
         self._lam_g: FloatArray | None = None
@@ -117,6 +123,7 @@ class IpoptBackend(Backend):
                 "sb": "yes",
                 "mu_strategy": "adaptive",
                 "warm_start_init_point": "no",
+                **({"max_wall_time": self.time_limit} if self.time_limit else {}),
             },
         }
         nlp = {"x": w, "p": ca.vertcat(qv, grad, pv), "f": obj, "g": g}
@@ -235,7 +242,8 @@ class IpoptBackend(Backend):
             status = _OK[raw]
         elif raw in _INFEASIBLE:
             status = "infeasible"
-        elif raw == "Maximum_Iterations_Exceeded" and viol < 1e-4:
+        elif raw in ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
+                     "Maximum_CpuTime_Exceeded") and viol < 1e-4:
             status = "inaccurate"
         else:
             status = "failed"

@@ -38,10 +38,11 @@ SOLVERS = ("osqp", "ipopt")
 
 
 def make_backend(name: str, problem: MpcProblem, clearance: ClearanceModel,
-                 candidates: int = 1) -> Backend:
+                 candidates: int = 1, realtime: bool = True) -> Backend:
     """The backend ``name`` ('osqp' or 'ipopt') for ``problem``; the QP backend solves with
     ``settings.qp_solver`` (OSQP directly, or another solver through qpsolvers), the NLP backend
-    with ``settings.nlp_method``. ``candidates``: QPs per closed-loop step (shares the budget)."""
+    with ``settings.nlp_method``. ``candidates``: QPs per closed-loop step (they share the time
+    budget); ``realtime=False`` (offline planning): no wall-time budget."""
     if name == "osqp":
         if problem.settings.qp_solver != "osqp":
             from .qpsolvers_ import QpsolversBackend
@@ -49,7 +50,7 @@ def make_backend(name: str, problem: MpcProblem, clearance: ClearanceModel,
             return QpsolversBackend(problem, clearance, candidates)
         from .osqp_ import OsqpBackend
 
-        return OsqpBackend(problem, clearance, candidates)
+        return OsqpBackend(problem, clearance, candidates, realtime=realtime)
     if name == "ipopt":
         if problem.settings.nlp_method != "ipopt":
             from .structured import StructuredNlpBackend
@@ -57,7 +58,7 @@ def make_backend(name: str, problem: MpcProblem, clearance: ClearanceModel,
             return StructuredNlpBackend(problem, clearance)
         from .casadi_ import IpoptBackend
 
-        return IpoptBackend(problem, clearance)
+        return IpoptBackend(problem, clearance, candidates, realtime=realtime)
     raise ConfigurationError(f"unknown MPC solver {name!r}; use one of {', '.join(SOLVERS)}")
 
 

@@ -66,18 +66,20 @@ class OsqpBackend(Backend):
     """Sequential quadratic programming with OSQP (one QP per iteration).
 
     ``candidates``: how many QPs one closed-loop step solves (each with its own backend), which
-    divides the time budget (:func:`qp_time_limit`)."""
+    divides the time budget (:func:`qp_time_limit`); ``realtime=False`` (offline planning): no
+    time budget, only ``osqp_max_iter``."""
 
     name = "osqp"
 
-    def __init__(self, problem: MpcProblem, clearance: ClearanceModel, candidates: int = 1) -> None:
+    def __init__(self, problem: MpcProblem, clearance: ClearanceModel, candidates: int = 1,
+                 realtime: bool = True) -> None:
         super().__init__(problem, clearance)
         self._solver: osqp.OSQP | None = None
         self._pattern: tuple[np.ndarray, ...] | None = None
         self._x: FloatArray | None = None
         self._y: FloatArray | None = None
         s = problem.settings
-        self.time_limit = qp_time_limit(s, candidates)
+        self.time_limit = qp_time_limit(s, candidates) if realtime else 1e10
         self.options = {
             "verbose": False,
             "eps_abs": s.osqp_eps,

@@ -114,7 +114,7 @@ def plan_scenario(
     problem = MpcProblem(model, settings, horizon=stages)
     clear = ClearanceModel(world, model, settings.pairs_per_stage, settings.cutoff + settings.margin,
                            settings.robot_pairs, settings.midpoints, settings.margin)
-    backend = make_backend(name, problem, clear)
+    backend = make_backend(name, problem, clear, realtime=False)
     v = scenario.command_velocity()
     cmd = scenario.command
     goal = getattr(cmd, "goal", None)
