@@ -6,7 +6,8 @@ swept clearances of a translating formation, and its time of first contact.
 Submodules: :mod:`.shapes` (validated dataclasses), :mod:`.analytic` (exact 2-D-plus-height signed
 distances, used instead of FCL's narrow phase), :mod:`.bounds` (the numpy broad phase, per-pair
 bounds and time-to-contact search), :mod:`.broadphase` (FCL AABB trees), :mod:`.clearances` (the
-result type), :mod:`.world` (:class:`World`).
+result type), :mod:`.world` (:class:`World`), :mod:`.arrays` (a world as arrays for the compiled
+kernels) and :mod:`.compiled` (the exact narrow phase and the MPC's clearance rows in numba).
 """
 
 from __future__ import annotations

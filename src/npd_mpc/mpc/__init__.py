@@ -3,7 +3,9 @@
 Modules: :mod:`.settings` (the ``[strategy]`` table), :mod:`.problem` (horizon, cost, linearised
 dynamics and constraints, the QP matrices — no solver), :mod:`.clearance` (linearised geometry
 clearances over the horizon), :mod:`.backend` (per-solve result, outer loop), :mod:`.osqp_` and
-:mod:`.casadi_` (the two backends), :mod:`.controller` (closed loop with fallbacks),
+:mod:`.casadi_` (the two backends), :mod:`.qpsolvers_` (the QP backend with any solver
+qpsolvers offers), :mod:`.structured` (the NLP backend's stage-structured methods: sqpmethod-RTI
+with HPIPM, fatrop), :mod:`.controller` (closed loop with fallbacks),
 :mod:`.plan` (offline long-horizon planning).
 
 ``build_mpc_controller(scenario, solver)`` is the entry point used by the strategies layer.
@@ -26,6 +28,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .osqp_ import OsqpBackend
     from .plan import PlanOutcome, plan_scenario
     from .problem import ClearanceRows, MpcProblem, QpData, Reference
+    from .qpsolvers_ import QpsolversBackend
+    from .structured import StructuredNlpBackend
 
 __all__ = [
     "ClearanceModel",
@@ -37,8 +41,10 @@ __all__ = [
     "OsqpBackend",
     "PlanOutcome",
     "QpData",
+    "QpsolversBackend",
     "Reference",
     "SolveResult",
+    "StructuredNlpBackend",
     "build_mpc_controller",
     "plan_scenario",
 ]
@@ -52,8 +58,10 @@ _LAZY = {
     "OsqpBackend": "osqp_",
     "PlanOutcome": "plan",
     "QpData": "problem",
+    "QpsolversBackend": "qpsolvers_",
     "Reference": "problem",
     "SolveResult": "backend",
+    "StructuredNlpBackend": "structured",
     "plan_scenario": "plan",
 }
 

@@ -247,6 +247,8 @@ class MpcSettings(BaseModel):
     @field_validator("qp_solver")
     @classmethod
     def _known_qp_solver(cls, name: str) -> str:
+        if name == "osqp":  # (the default: nothing else to load)
+            return name
         from .qpsolvers_ import check_qp_solver
 
         return check_qp_solver(name)
