@@ -31,6 +31,7 @@ from npd_mpc.geometry import (
     compiled,
 )
 from npd_mpc.geometry.analytic import convex_hull, prism_distance
+from npd_mpc.geometry.arrays import WorldArrays
 from npd_mpc.mpc.clearance import ClearanceModel
 
 TOL = 1e-9
@@ -174,3 +175,19 @@ def test_compiled_rows_equal_the_per_pair_path(seed: int) -> None:
         assert np.array_equal(a.active, b.active)
         n_rows += _assert_same_rows(a, b, fast.k_pairs)
     assert n_rows > 20 and fast.reused == ref.reused
+
+
+def test_body_cores_as_casadi_expressions_are_the_worlds() -> None:
+    """WorldArrays.body_expr (what the MPC evaluates for every stage point) gives the cores and
+    kinematics of World.body_prisms at random configurations (box / cylinder bodies)."""
+    rng = np.random.default_rng(7)
+    world = _world(rng, 3, platform_pairs=True, obj="box")
+    arrays = WorldArrays(world)
+    qq = rng.uniform(-2.0, 2.0, (5, 15))
+    cores, kin, _ = arrays.evaluate_bodies(qq)
+    for m, q in enumerate(qq):
+        for b, (core, *_rest) in enumerate(world.body_prisms(q)):
+            np.testing.assert_allclose(cores[m, b, : len(core)], np.asarray(core), atol=1e-12)
+            assert arrays.count[b] == len(core)
+        kw = world._kinematics(q)
+        np.testing.assert_allclose(kin[m], [[k[0], k[1], k[2]] for k in kw], atol=1e-12)

@@ -63,7 +63,6 @@ class WorldArrays:
         geo = world.geometry
         self.bodies: list[tuple[str, int]] = list(world.bodies)
         #: per body: its kind and robot (-1: the object)
-        self.bodies_kind = np.array([k for k, _ in self.bodies], dtype="<U8")
         self.bodies_robot = np.array([i for _, i in self.bodies], dtype=np.int64)
         codes = {"platform": 0, "link1": 1, "link2": 2, "object": 3}
         self.kind_code = np.array([codes[k] for k, _ in self.bodies], dtype=np.int64)
