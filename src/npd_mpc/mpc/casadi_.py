@@ -16,13 +16,39 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
 
+from ..errors import ConfigurationError
 from ..team import FloatArray
 from .backend import Backend, Subsolution
 from .clearance import ClearanceModel
 from .problem import INF, ClearanceRows, MpcProblem, Reference
 
-__all__ = ["IpoptBackend"]
+__all__ = ["IpoptBackend", "nlp_bounds", "pattern_values", "upper_pattern"]
+
+
+def upper_pattern(m: sp.spmatrix) -> sp.csc_matrix:
+    """The upper triangle of ``m`` (CSC, sorted indices): the pattern of the Hessian values."""
+    u = sp.triu(sp.csc_matrix(m), format="csc")
+    u.sort_indices()
+    return u
+
+
+def pattern_values(m: sp.spmatrix, pattern: sp.csc_matrix) -> FloatArray:
+    """The values of ``m``'s upper triangle at the nonzeros of ``pattern`` (ConfigurationError if
+    ``m`` has a nonzero outside it)."""
+    u = upper_pattern(m)
+    if u.nnz == pattern.nnz and np.array_equal(u.indptr, pattern.indptr) and np.array_equal(
+            u.indices, pattern.indices):
+        return u.data
+    # the same entries in a different storage (explicit zeros dropped, ...): look them up
+    full = sp.csc_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
+                         shape=pattern.shape)
+    if (abs(u) - abs(u).multiply(full)).count_nonzero():
+        raise ConfigurationError(
+            "the cost Hessian has nonzeros outside the pattern fixed when the NLP was built")
+    return np.asarray(u[pattern.indices, np.repeat(np.arange(pattern.shape[1]),
+                                                    np.diff(pattern.indptr))]).ravel()
 
 _OK = {"Solve_Succeeded": "solved", "Solved_To_Acceptable_Level": "inaccurate"}
 _INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
@@ -33,8 +59,14 @@ class IpoptBackend(Backend):
 
     name = "ipopt"
 
-    def __init__(self, problem: MpcProblem, clearance: ClearanceModel) -> None:
+    def __init__(self, problem: MpcProblem, clearance: ClearanceModel, candidates: int = 1,
+                 realtime: bool = True) -> None:
         super().__init__(problem, clearance)
+        from .osqp_ import qp_time_limit
+
+        #: wall-time cap of one NLP solve [s] in closed loop: ten times the QP backend's budget,
+        #: a safety net against runaway solves (an infeasible start took seconds per step)
+        self.time_limit = 10 * qp_time_limit(problem.settings, candidates) if realtime else None
         self._build()
         self._x: FloatArray | None = None
         self._lam_g: FloatArray | None = None
@@ -51,8 +83,15 @@ class IpoptBackend(Backend):
         zs = [w[lay.z(k)] for k in range(h + 1)]
         us = [w[lay.u(k)] for k in range(h)]
         ss = w[lay.s0 :]
-        p_dm = ca.DM(pr.hessian())
-        obj = 0.5 * ca.bilin(p_dm, w, w) + ca.dot(qv, w)
+        # the cost Hessian's nonzeros (upper triangle, the fixed pattern of problem.P) are
+        # parameters: their values may change from solve to solve (see _hessian_values)
+        pu = upper_pattern(pr.P)
+        self._p_pattern = pu
+        pv = ca.SX.sym("pv", pu.nnz)
+        rows = pu.indices
+        cols = np.repeat(np.arange(pu.shape[1]), np.diff(pu.indptr))
+        half = np.where(rows == cols, 0.5, 1.0)
+        obj = ca.dot(pv, ca.DM(half) * w[rows.tolist()] * w[cols.tolist()]) + ca.dot(qv, w)
         rk4 = pr.model.sym["rk4"]
         dyn, xs, rates, clear = [], [], [], []
         for k in range(h):
@@ -84,9 +123,10 @@ class IpoptBackend(Backend):
                 "sb": "yes",
                 "mu_strategy": "adaptive",
                 "warm_start_init_point": "no",
+                **({"max_wall_time": self.time_limit} if self.time_limit else {}),
             },
         }
-        nlp = {"x": w, "p": ca.vertcat(qv, grad), "f": obj, "g": g}
+        nlp = {"x": w, "p": ca.vertcat(qv, grad, pv), "f": obj, "g": g}
         self.solver = ca.nlpsol("mpc_ipopt", "ipopt", nlp, opts)
         warm = dict(opts)
         warm["ipopt"] = dict(opts["ipopt"])
@@ -105,6 +145,15 @@ class IpoptBackend(Backend):
             [np.zeros(h * nz), np.full(h * n, s.mu), np.tile(-lim, h)]
         )
         self._ubg_fixed = np.concatenate([np.zeros(h * nz), np.full(h * n, INF), np.tile(lim, h)])
+
+    def _hessian_values(self, ref: Reference) -> FloatArray:
+        """The cost Hessian's upper-triangle values for this solve, in the pattern of
+        ``problem.P``: from ``problem.cost_hessian(ref)`` when the problem has one (a cost that
+        changes per solve), else ``problem.P``."""
+        pr = self.problem
+        fn = getattr(pr, "cost_hessian", None)
+        m = fn(ref) if callable(fn) else pr.P
+        return pattern_values(m, self._p_pattern)
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -138,25 +187,7 @@ class IpoptBackend(Backend):
     def _bounds(
         self, z0: FloatArray, zbar: FloatArray, ubar: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        pr = self.problem
-        s = pr.settings
-        lay = pr.layout
-        tr = max(s.trust_region, 1e-6)
-        zlo, zhi = zbar - tr, zbar + tr
-        for i in range(pr.n):
-            a, b = 3 + 3 * i, 4 + 3 * i
-            zlo[1:, a] = np.maximum(zlo[1:, a], s.alpha_limits[0])
-            zhi[1:, a] = np.minimum(zhi[1:, a], s.alpha_limits[1])
-            zlo[1:, b] = np.maximum(zlo[1:, b], s.beta_limits[0])
-            zhi[1:, b] = np.minimum(zhi[1:, b], s.beta_limits[1])
-        zhi = np.maximum(zhi, zlo)
-        zlo[0] = zhi[0] = z0
-        ulim = np.concatenate([[s.u_max, s.u_max], np.full(lay.n_u - 2, s.u_internal_max)])
-        lbx = np.concatenate([zlo.ravel(), np.tile(-ulim, lay.horizon), np.zeros(lay.horizon * lay.k_pairs)])
-        ubx = np.concatenate(
-            [zhi.ravel(), np.tile(ulim, lay.horizon), np.full(lay.horizon * lay.k_pairs, INF)]
-        )
-        return lbx, ubx
+        return nlp_bounds(self.problem, z0, zbar, ubar)
 
     def _subproblem(
         self,
@@ -174,7 +205,7 @@ class IpoptBackend(Backend):
         grad = np.where(rows.active[:, :, None], rows.grad, 0.0)
         lo_c = s.margin + s.sample_backoff - rows.constant(zbar)
         lo_c = np.where(rows.active, lo_c, -INF)
-        p = np.concatenate([pr.q_vector(ref), grad.ravel()])
+        p = np.concatenate([pr.q_vector(ref), grad.ravel(), self._hessian_values(ref)])
         lbx, ubx = self._bounds(z0.copy(), zbar.copy(), ubar)
         lbg = np.concatenate([self._lbg_fixed, lo_c.ravel()])
         ubg = np.concatenate([self._ubg_fixed, np.full(lo_c.size, INF)])
@@ -211,7 +242,8 @@ class IpoptBackend(Backend):
             status = _OK[raw]
         elif raw in _INFEASIBLE:
             status = "infeasible"
-        elif raw == "Maximum_Iterations_Exceeded" and viol < 1e-4:
+        elif raw in ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
+                     "Maximum_CpuTime_Exceeded") and viol < 1e-4:
             status = "inaccurate"
         else:
             status = "failed"
@@ -223,3 +255,28 @@ class IpoptBackend(Backend):
         self.reset()
         return Subsolution("failed" if status != "infeasible" else status, None, iters, viol,
                            f"IPOPT: {raw}")
+
+
+def nlp_bounds(pr: MpcProblem, z0: FloatArray, zbar: FloatArray,
+               ubar: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Variable bounds (layout order) of the NLP: the trust region around ``zbar`` intersected
+    with the joint limits, z_0 fixed, input bounds, slacks >= 0."""
+    s = pr.settings
+    lay = pr.layout
+    zbar = np.array(zbar, dtype=float)
+    tr = max(s.trust_region, 1e-6)
+    zlo, zhi = zbar - tr, zbar + tr
+    for i in range(pr.n):
+        a, b = 3 + 3 * i, 4 + 3 * i
+        zlo[1:, a] = np.maximum(zlo[1:, a], s.alpha_limits[0])
+        zhi[1:, a] = np.minimum(zhi[1:, a], s.alpha_limits[1])
+        zlo[1:, b] = np.maximum(zlo[1:, b], s.beta_limits[0])
+        zhi[1:, b] = np.minimum(zhi[1:, b], s.beta_limits[1])
+    zhi = np.maximum(zhi, zlo)
+    zlo[0] = zhi[0] = z0
+    ulim = np.concatenate([[s.u_max, s.u_max], np.full(lay.n_u - 2, s.u_internal_max)])
+    lbx = np.concatenate([zlo.ravel(), np.tile(-ulim, lay.horizon),
+                          np.zeros(lay.horizon * lay.k_pairs)])
+    ubx = np.concatenate([zhi.ravel(), np.tile(ulim, lay.horizon),
+                          np.full(lay.horizon * lay.k_pairs, INF)])
+    return lbx, ubx
