@@ -190,7 +190,8 @@ def test_unknown_or_missing_qp_solver_is_a_clear_error() -> None:
         with pytest.raises(ValueError, match="not installed: pip install"):
             check_qp_solver(missing[0])
     pr, cm, _ = _problem()
-    pr.settings = pr.settings.model_copy(update={"qp_solver": "nosuch"})  # bypasses validation
+    # settings that skipped validation (model_construct) still get a clear error from the backend
+    pr.settings = MpcSettings.model_construct(**{**dict(pr.settings), "qp_solver": "nosuch"})
     with pytest.raises(ConfigurationError, match="unknown QP solver"):
         make_backend("osqp", pr, cm)
 

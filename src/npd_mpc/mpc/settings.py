@@ -218,7 +218,7 @@ class MpcSettings(ValidatedModel):
         "kept so batch tools can record one per run.",
     )
 
-    # --- solver choice and real-time budget (issue #11) ---------------------------------------
+    # --- solver choice and real-time budget ------------------------------------------------
     qp_solver: str = Field(
         default="osqp",
         description="QP solver of the QP backend (solver 'osqp'): 'osqp' talks to OSQP directly "
