@@ -4,10 +4,12 @@ Modules: :mod:`.settings` (the ``[strategy]`` table), :mod:`.problem` (horizon, 
 dynamics and constraints, the QP matrices — no solver), :mod:`.references` (what one candidate
 tracks: a route with contouring weights, posture targets of the reconfiguration),
 :mod:`.clearance` (linearised geometry clearances over the horizon), :mod:`.backend` (per-solve
-result, outer loop), :mod:`.osqp_` and :mod:`.casadi_` (the two backends), :mod:`.candidates`
-(one local MPC per route candidate and the choice between them), :mod:`.controller` (closed loop
-with guidance, fallbacks and the safe stop), :mod:`.plan` (offline long-horizon planning). The
-route candidates come from :mod:`npd_mpc.guidance`.
+result, outer loop), :mod:`.osqp_` and :mod:`.casadi_` (the two backends), :mod:`.qpsolvers_`
+(the QP backend with any solver qpsolvers offers), :mod:`.structured` (the NLP backend's
+stage-structured methods: sqpmethod-RTI with HPIPM, fatrop), :mod:`.candidates` (one local MPC
+per route candidate and the choice between them), :mod:`.controller` (closed loop with
+guidance, fallbacks and the safe stop), :mod:`.plan` (offline long-horizon planning). The route
+candidates come from :mod:`npd_mpc.guidance`.
 
 ``build_mpc_controller(scenario, solver)`` is the entry point used by the strategies layer.
 The heavier classes are imported lazily (``npd_mpc.mpc.MpcProblem`` etc. still work), so that
@@ -29,6 +31,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .osqp_ import OsqpBackend
     from .plan import PlanOutcome, plan_scenario
     from .problem import ClearanceRows, MpcProblem, QpData, Reference
+    from .qpsolvers_ import QpsolversBackend
+    from .structured import StructuredNlpBackend
 
 __all__ = [
     "ClearanceModel",
@@ -41,8 +45,10 @@ __all__ = [
     "OsqpBackend",
     "PlanOutcome",
     "QpData",
+    "QpsolversBackend",
     "Reference",
     "SolveResult",
+    "StructuredNlpBackend",
     "build_mpc_controller",
     "plan_scenario",
 ]
@@ -57,8 +63,10 @@ _LAZY = {
     "OsqpBackend": "osqp_",
     "PlanOutcome": "plan",
     "QpData": "problem",
+    "QpsolversBackend": "qpsolvers_",
     "Reference": "problem",
     "SolveResult": "backend",
+    "StructuredNlpBackend": "structured",
     "plan_scenario": "plan",
 }
 

@@ -21,9 +21,8 @@ from ..team import FloatArray
 from .backend import Backend, Subsolution, stage_index
 from .clearance import ClearanceModel
 from .problem import INF, ClearanceRows, MpcProblem, Reference
-from .problem import _has_guidance as _guided
 
-__all__ = ["IpoptBackend"]
+__all__ = ["IpoptBackend", "nlp_bounds"]
 
 _OK = {"Solve_Succeeded": "solved", "Solved_To_Acceptable_Level": "inaccurate"}
 _INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
@@ -34,8 +33,14 @@ class IpoptBackend(Backend):
 
     name = "ipopt"
 
-    def __init__(self, problem: MpcProblem, clearance: ClearanceModel) -> None:
+    def __init__(self, problem: MpcProblem, clearance: ClearanceModel, candidates: int = 1,
+                 realtime: bool = True) -> None:
         super().__init__(problem, clearance)
+        from .osqp_ import qp_time_limit
+
+        #: wall-time cap of one NLP solve [s] in closed loop: ten times the QP backend's budget,
+        #: a safety net against runaway solves (an infeasible start took seconds per step)
+        self.time_limit = 10 * qp_time_limit(problem.settings, candidates) if realtime else None
         self._build()
         self._x: FloatArray | None = None
         self._lam_g: FloatArray | None = None
@@ -52,19 +57,19 @@ class IpoptBackend(Backend):
         zs = [w[lay.z(k)] for k in range(h + 1)]
         us = [w[lay.u(k)] for k in range(h)]
         ss = w[lay.s0 :]
-        # the cost Hessian's nonzeros (upper triangle, pattern ``problem.P_pattern``) are
-        # parameters: the guided references change them per solve
-        pat = pr.P_pattern.tocoo()
-        pv = ca.SX.sym("pv", pat.nnz)
-        self._p_order = _csc_order(pr.P_pattern)
-        rows, cols = pat.row[self._p_order], pat.col[self._p_order]
+        # the cost Hessian's nonzeros (upper triangle, the fixed pattern problem.P_pattern) are
+        # parameters: the guided references change them from solve to solve
+        pu = pr.P_pattern
+        self._p_pattern = pu
+        pv = ca.SX.sym("pv", pu.nnz)
+        rows = pu.indices
+        cols = np.repeat(np.arange(pu.shape[1]), np.diff(pu.indptr))
         half = np.where(rows == cols, 0.5, 1.0)
-        quad = ca.dot(pv, ca.DM(half) * w[rows.tolist()] * w[cols.tolist()])
-        obj = quad + ca.dot(qv, w)
+        obj = ca.dot(pv, ca.DM(half) * w[rows.tolist()] * w[cols.tolist()]) + ca.dot(qv, w)
         rk4 = pr.model.sym["rk4"]
         dyn, xs, rates, clear = [], [], [], []
         for k in range(h):
-            dyn.append(zs[k + 1] - rk4(zs[k], us[k], pr.step))
+            dyn.append(zs[k + 1] - rk4(zs[k], us[k], float(pr.steps[k])))
             xs.append(pr.arm_x_expr(zs[k + 1]))
             rates.append(pr.rates_expr(zs[k], us[k]))
             gk = ca.reshape(grad[k * kp * nz : (k + 1) * kp * nz], nz, kp).T  # (R, n_z)
@@ -92,9 +97,10 @@ class IpoptBackend(Backend):
                 "sb": "yes",
                 "mu_strategy": "adaptive",
                 "warm_start_init_point": "no",
+                **({"max_wall_time": self.time_limit} if self.time_limit else {}),
             },
         }
-        nlp = {"x": w, "p": ca.vertcat(pv, qv, grad), "f": obj, "g": g}
+        nlp = {"x": w, "p": ca.vertcat(qv, grad, pv), "f": obj, "g": g}
         self.solver = ca.nlpsol("mpc_ipopt", "ipopt", nlp, opts)
         warm = dict(opts)
         warm["ipopt"] = dict(opts["ipopt"])
@@ -113,6 +119,11 @@ class IpoptBackend(Backend):
             [np.zeros(h * nz), np.full(h * n, s.mu), np.tile(-lim, h)]
         )
         self._ubg_fixed = np.concatenate([np.zeros(h * nz), np.full(h * n, INF), np.tile(lim, h)])
+
+    def _hessian_values(self, ref: Reference) -> FloatArray:
+        """The cost Hessian's upper-triangle values for this solve (``problem.cost_hessian``,
+        in the pattern ``problem.P_pattern`` the NLP was built with)."""
+        return self.problem.cost_hessian(ref).data
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -143,25 +154,7 @@ class IpoptBackend(Backend):
     def _bounds(
         self, z0: FloatArray, zbar: FloatArray, ubar: FloatArray
     ) -> tuple[FloatArray, FloatArray]:
-        pr = self.problem
-        s = pr.settings
-        lay = pr.layout
-        tr = max(s.trust_region, 1e-6)
-        zlo, zhi = zbar - tr, zbar + tr
-        for i in range(pr.n):
-            a, b = 3 + 3 * i, 4 + 3 * i
-            zlo[1:, a] = np.maximum(zlo[1:, a], s.alpha_limits[0])
-            zhi[1:, a] = np.minimum(zhi[1:, a], s.alpha_limits[1])
-            zlo[1:, b] = np.maximum(zlo[1:, b], s.beta_limits[0])
-            zhi[1:, b] = np.minimum(zhi[1:, b], s.beta_limits[1])
-        zhi = np.maximum(zhi, zlo)
-        zlo[0] = zhi[0] = z0
-        ulim = np.concatenate([[s.u_max, s.u_max], np.full(lay.n_u - 2, s.u_internal_max)])
-        lbx = np.concatenate([zlo.ravel(), np.tile(-ulim, lay.horizon), np.zeros(lay.horizon * lay.k_pairs)])
-        ubx = np.concatenate(
-            [zhi.ravel(), np.tile(ulim, lay.horizon), np.full(lay.horizon * lay.k_pairs, INF)]
-        )
-        return lbx, ubx
+        return nlp_bounds(self.problem, z0, zbar, ubar)
 
     def _subproblem(
         self,
@@ -179,8 +172,7 @@ class IpoptBackend(Backend):
         grad = np.where(rows.active[:, :, None], rows.grad, 0.0)
         lo_c = s.margin + s.sample_backoff - rows.constant(zbar)
         lo_c = np.where(rows.active, lo_c, -INF)
-        p_vals = pr.cost_matrix(ref).data if _guided(ref) else pr.P.data
-        p = np.concatenate([p_vals, pr.q_vector(ref), grad.ravel()])
+        p = np.concatenate([pr.q_vector(ref), grad.ravel(), self._hessian_values(ref)])
         lbx, ubx = self._bounds(z0.copy(), zbar.copy(), ubar)
         lbg = np.concatenate([self._lbg_fixed, lo_c.ravel()])
         ubg = np.concatenate([self._ubg_fixed, np.full(lo_c.size, INF)])
@@ -217,7 +209,8 @@ class IpoptBackend(Backend):
             status = _OK[raw]
         elif raw in _INFEASIBLE:
             status = "infeasible"
-        elif raw == "Maximum_Iterations_Exceeded" and viol < 1e-4:
+        elif raw in ("Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
+                     "Maximum_CpuTime_Exceeded") and viol < 1e-4:
             status = "inaccurate"
         else:
             status = "failed"
@@ -231,12 +224,26 @@ class IpoptBackend(Backend):
                            f"IPOPT: {raw}")
 
 
-def _csc_order(m: Any) -> np.ndarray:
-    """Permutation taking ``m.tocoo()``'s entries to ``m.data``'s (CSC) order."""
-    coo = m.tocoo()
-    key = coo.col.astype(np.int64) * m.shape[0] + coo.row
-    csc_rows = m.indices
-    csc_cols = np.repeat(np.arange(m.shape[1]), np.diff(m.indptr))
-    want = csc_cols.astype(np.int64) * m.shape[0] + csc_rows
-    pos = {int(k): i for i, k in enumerate(key)}
-    return np.array([pos[int(k)] for k in want], dtype=np.int64)
+def nlp_bounds(pr: MpcProblem, z0: FloatArray, zbar: FloatArray,
+               ubar: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Variable bounds (layout order) of the NLP: the trust region around ``zbar`` intersected
+    with the joint limits, z_0 fixed, input bounds, slacks >= 0."""
+    s = pr.settings
+    lay = pr.layout
+    zbar = np.array(zbar, dtype=float)
+    tr = max(s.trust_region, 1e-6)
+    zlo, zhi = zbar - tr, zbar + tr
+    for i in range(pr.n):
+        a, b = 3 + 3 * i, 4 + 3 * i
+        zlo[1:, a] = np.maximum(zlo[1:, a], s.alpha_limits[0])
+        zhi[1:, a] = np.minimum(zhi[1:, a], s.alpha_limits[1])
+        zlo[1:, b] = np.maximum(zlo[1:, b], s.beta_limits[0])
+        zhi[1:, b] = np.minimum(zhi[1:, b], s.beta_limits[1])
+    zhi = np.maximum(zhi, zlo)
+    zlo[0] = zhi[0] = z0
+    ulim = np.concatenate([[s.u_max, s.u_max], np.full(lay.n_u - 2, s.u_internal_max)])
+    lbx = np.concatenate([zlo.ravel(), np.tile(-ulim, lay.horizon),
+                          np.zeros(lay.horizon * lay.k_pairs)])
+    ubx = np.concatenate([zhi.ravel(), np.tile(ulim, lay.horizon),
+                          np.full(lay.horizon * lay.k_pairs, INF)])
+    return lbx, ubx

@@ -48,16 +48,28 @@ __all__ = ["MpcController", "MpcPrediction", "build_mpc_controller", "make_backe
 SOLVERS = ("osqp", "ipopt")
 
 
-def make_backend(name: str, problem: MpcProblem, clearance: ClearanceModel) -> Backend:
-    """The backend ``name`` ('osqp' or 'ipopt') for ``problem``."""
+def make_backend(name: str, problem: MpcProblem, clearance: ClearanceModel,
+                 candidates: int = 1, realtime: bool = True) -> Backend:
+    """The backend ``name`` ('osqp' or 'ipopt') for ``problem``; the QP backend solves with
+    ``settings.qp_solver`` (OSQP directly, or another solver through qpsolvers), the NLP backend
+    with ``settings.nlp_method``. ``candidates``: QPs per closed-loop step (they share the time
+    budget); ``realtime=False`` (offline planning): no wall-time budget."""
     if name == "osqp":
+        if problem.settings.qp_solver != "osqp":
+            from .qpsolvers_ import QpsolversBackend
+
+            return QpsolversBackend(problem, clearance, candidates)
         from .osqp_ import OsqpBackend
 
-        return OsqpBackend(problem, clearance)
+        return OsqpBackend(problem, clearance, candidates, realtime=realtime)
     if name == "ipopt":
+        if problem.settings.nlp_method != "ipopt":
+            from .structured import StructuredNlpBackend
+
+            return StructuredNlpBackend(problem, clearance)
         from .casadi_ import IpoptBackend
 
-        return IpoptBackend(problem, clearance)
+        return IpoptBackend(problem, clearance, candidates, realtime=realtime)
     raise ConfigurationError(f"unknown MPC solver {name!r}; use one of {', '.join(SOLVERS)}")
 
 
@@ -175,7 +187,8 @@ class MpcController(Controller):
                 self.settings.midpoints, self.settings.margin, self.settings.clearance_refresh,
                 self.settings.fresh_stages, self.settings.reuse_radius,
             )
-            self.backend = make_backend(self.solver, self.problem, clear)
+            self.backend = make_backend(self.solver, self.problem, clear,
+                                        candidates=self.settings.candidates_per_step)
         self.guidance = None  # the guidance plans from this start (its commanded line, origin)
         assert self.backend is not None and self.problem is not None
         self.backend.reset()
@@ -211,6 +224,7 @@ class MpcController(Controller):
 
         s = self.settings
         params = {"mu": s.mu, "margin": s.margin}
+        assert self.world is not None  # guidance runs only with obstacles
         return Guidance(self.team, self.world, s.guidance, margin=s.margin,
                         velocity=self.velocity, duration=self.duration, goal=self.goal,
                         waypoints=self.waypoints, feasibility_params=params)
@@ -248,7 +262,8 @@ class MpcController(Controller):
             # withdrawn (the line's analytic test re-run mid-manoeuvre, or no route within the
             # time left near the end), but kept while its own MPC finds it usable
             kept.append(old.pop(act.label))
-        kept.append(old.pop("free", None) or self._new_candidate("free", "free"))
+        free = old.pop("free", None)
+        kept.append(free if free is not None else self._new_candidate("free", "free"))
         fresh = [c for c in kept if c.evaluations == 0]
         self.candidates = kept
         assert self.model is not None

@@ -129,7 +129,7 @@ def plan_scenario(
     problem = MpcProblem(model, settings, horizon=stages, step=settings.step)
     clear = ClearanceModel(world, model, settings.pairs_per_stage, settings.cutoff + settings.margin,
                            settings.robot_pairs, settings.midpoints, settings.margin)
-    template = make_backend(name, problem, clear)
+    template = make_backend(name, problem, clear, realtime=False)
     v = scenario.command_velocity()
     candidates = _candidates(scenario, settings, team, world, problem, q0, z0, v)
     n_iter = iterations if iterations is not None else settings.plan_iterations

@@ -459,8 +459,8 @@ class MpcProblem:
         self.prox = prox
         default = Reference(np.zeros((h, 2)), np.zeros(self.n), np.zeros(nu))
         #: the Hessian's upper triangle for a plain velocity-tracking reference (no route)
-        self.P = self.cost_matrix(default)
-        self.P_qp = self.cost_matrix(default, proximal=True)
+        self.P = self.cost_hessian(default)
+        self.P_qp = self.cost_hessian(default, proximal=True)
         self._hessian: sp.csc_matrix | None = None
 
     def _state_weights(self) -> FloatArray:
@@ -498,7 +498,7 @@ class MpcProblem:
             zz[:, 4 + 3 * np.arange(n)] += wt
         return diag, xy
 
-    def cost_matrix(self, ref: Reference, proximal: bool = False) -> sp.csc_matrix:
+    def cost_hessian(self, ref: Reference, proximal: bool = False) -> sp.csc_matrix:
         """Upper triangle of the cost Hessian for ``ref`` (pattern :attr:`P_pattern`); with
         ``proximal`` the QP's, which adds the proximal term ``w_prox`` on z_1..z_H and u."""
         diag, xy = self._diag_and_xy(ref)
@@ -509,7 +509,7 @@ class MpcProblem:
     def hessian(self, ref: Reference | None = None) -> sp.csc_matrix:
         """The full symmetric cost Hessian (of ``ref``; default: plain velocity tracking)."""
         if ref is not None:
-            p = self.cost_matrix(ref)
+            p = self.cost_hessian(ref)
             return (p + p.T - sp.diags(p.diagonal())).tocsc()
         if self._hessian is None:
             self._hessian = (self.P + self.P.T - sp.diags(self.P.diagonal())).tocsc()
@@ -567,7 +567,7 @@ class MpcProblem:
 
     def cost(self, w: FloatArray, ref: Reference) -> float:
         """Full cost of decision vector ``w``."""
-        p = self.cost_matrix(ref) if _has_guidance(ref) else self.P
+        p = self.cost_hessian(ref) if _has_guidance(ref) else self.P
         # 1/2 w'Hw with H = P + P' - diag(P) from the upper triangle P alone
         quad = float(w @ (p @ w)) - 0.5 * float(np.sum(p.diagonal() * w * w))
         return quad + float(self.q_vector(ref) @ w) + self.cost_constant(ref)
@@ -661,7 +661,7 @@ class MpcProblem:
         lo_c = s.margin + backoff - clear.constant(zbar)
         lo[rc] = np.where(clear.active, lo_c, -INF).ravel()
         a_mat = _with_data(self.A_pattern, self._a_values(stage, state, clear, sign))
-        p_mat = self.cost_matrix(ref, proximal=True) if _has_guidance(ref) else self.P_qp
+        p_mat = self.cost_hessian(ref, proximal=True) if _has_guidance(ref) else self.P_qp
         qv = self.q_vector(ref) - self.prox * self.layout.join(zbar, ubar)
         return QpData(p_mat, qv, a_mat, lo, hi, self.row_blocks)
 
