@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from npd_mpc.errors import ConfigurationError
+from npd_mpc.errors import ConfigurationError, InfeasibleError
 from npd_mpc.mpc import MpcSettings
 from npd_mpc.mpc.clearance import ClearanceModel
 from npd_mpc.mpc.controller import MpcController, make_backend
@@ -138,19 +138,16 @@ def test_time_limit_from_the_solve_period_and_candidates() -> None:
     assert qp_time_limit(st.model_copy(update={"solve_period": 0.2})) == pytest.approx(0.1)
 
 
-def test_infeasible_start_ends_within_the_budget() -> None:
-    """thesis-swing starts with X_1 = -0.745 m < mu: every QP is infeasible. Each solve stops at
-    the iteration cap or the time budget (not at OSQP's detection after thousands of iterations)
-    and the controller falls back, then stops safely."""
+def test_a_start_outside_the_limits_is_refused_at_once() -> None:
+    """A start the MPC's limits exclude (here a shoulder beyond alpha_limits) would make every QP
+    infeasible: it is refused at once with one line, not stepped through the iteration cap.
+    (thesis-swing's arm behind its platform is not such a start: see test_mpc_guided.py.)"""
     sc = load_scenario("thesis-swing").with_strategy("mpc-osqp")
-    st = sc.strategy.model_copy(update={"osqp_max_iter": 200})
+    st = sc.strategy.model_copy(update={"alpha_limits": (-2.0, 2.0)})
     team = sc.build_team()
     ctrl = MpcController(team, st, sc.build_world(team), sc.command_velocity())
-    q = sc.q0_array()
-    for k in range(4):
-        ctrl(0.1 * k, q)
-    assert all(r["iterations"] <= 2 * st.osqp_max_iter for r in ctrl.results)
-    assert ctrl.failures and ctrl.fallbacks["safe_stop"] >= 1
+    with pytest.raises(InfeasibleError, match=r"robot 1 starts with alpha = 2\.5 rad outside"):
+        ctrl(0.0, sc.q0_array())
 
 
 def test_qpsolvers_form_of_the_qp_is_the_same_problem() -> None:
@@ -238,3 +235,14 @@ def test_fatrop_solves_the_ipopt_nlp() -> None:
     assert a.ok and b.ok
     np.testing.assert_allclose(a.u, b.u, atol=1e-4)
     assert a.cost == pytest.approx(b.cost, abs=1e-4)  # both to tolerance 1e-6
+
+
+def test_sqp_rti_refuses_input_rate_weights() -> None:
+    """HPIPM's stage structure cannot couple consecutive inputs: w_rate > 0 is a clear error."""
+    from npd_mpc.mpc.structured import StructuredNlpBackend
+
+    pr, cm, _ = _problem()
+    pr2 = MpcProblem(pr.model, pr.settings.model_copy(update={"nlp_method": "sqp-rti",
+                                                               "w_rate": 0.01}))
+    with pytest.raises(ConfigurationError, match="w_rate = 0"):
+        StructuredNlpBackend(pr2, cm)

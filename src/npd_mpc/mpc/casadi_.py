@@ -176,6 +176,9 @@ class IpoptBackend(Backend):
         lbx, ubx = self._bounds(z0.copy(), zbar.copy(), ubar)
         lbg = np.concatenate([self._lbg_fixed, lo_c.ravel()])
         ubg = np.concatenate([self._ubg_fixed, np.full(lo_c.size, INF)])
+        xl, xu = x_row_bounds(pr, z0, ref)  # s_i X_i >= lower_i as bounds on X_i
+        rx = self._g_blocks["arm_x"]
+        lbg[rx], ubg[rx] = np.tile(xl, lay.horizon), np.tile(xu, lay.horizon)
         x0 = lay.join(zbar, ubar)
         timing["linearise"] += time.perf_counter() - t
         t = time.perf_counter()
@@ -222,6 +225,13 @@ class IpoptBackend(Backend):
         self.reset()
         return Subsolution("failed" if status != "infeasible" else status, None, iters, viol,
                            f"IPOPT: {raw}")
+
+
+def x_row_bounds(pr: MpcProblem, z0: FloatArray, ref: Reference) -> tuple[FloatArray, FloatArray]:
+    """Bounds (lower, upper) on every X_i (N,) from the problem's s_i X_i >= lower_i: X_i >=
+    lower_i for an arm in front of its platform, X_i <= -lower_i for one behind it."""
+    sign, lower = pr.x_bounds(z0, ref)
+    return np.where(sign > 0, lower, -INF), np.where(sign > 0, INF, -lower)
 
 
 def nlp_bounds(pr: MpcProblem, z0: FloatArray, zbar: FloatArray,

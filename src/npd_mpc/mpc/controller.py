@@ -205,6 +205,17 @@ class MpcController(Controller):
                 "frame, at the singularity X = 0 of the object modes: the MPC cannot move the "
                 f"object from there; start with |X| >= mu = {self.settings.mu} m"
             )
+        qq = np.asarray(q0, dtype=float).reshape(-1, 5)
+        for j, (name, (lo, hi)) in enumerate((("alpha", self.settings.alpha_limits),
+                                              ("beta", self.settings.beta_limits))):
+            out = np.flatnonzero((qq[:, 3 + j] < lo - 1e-9) | (qq[:, 3 + j] > hi + 1e-9))
+            if out.size:
+                i = int(out[0])
+                raise InfeasibleError(
+                    f"robot {i + 1} starts with {name} = {qq[i, 3 + j]:.4g} rad outside the "
+                    f"MPC's {name}_limits [{lo:g}, {hi:g}] rad: widen [strategy] "
+                    f"{name}_limits or start inside them"
+                )
         self._x_sign = np.where(x0 < 0.0, -1.0, 1.0)
         self.candidates = [self._new_candidate("free", "free")]
         self._now = t0

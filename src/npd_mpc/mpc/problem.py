@@ -440,8 +440,10 @@ class MpcProblem:
         s, lay = self.settings, self.layout
         h, nu, nz = lay.horizon, lay.n_u, lay.n_z
         diag = np.arange(lay.n_w)
+        # (the rate couplings only when they are weighted: a stage-structured solver such as
+        # HPIPM cannot couple inputs of consecutive stages)
         rate_i = np.concatenate([lay.u(k - 1).start + np.arange(nu) for k in range(1, h)]) \
-            if h > 1 else np.zeros(0, dtype=np.int64)
+            if h > 1 and s.w_rate > 0 else np.zeros(0, dtype=np.int64)
         rate_j = rate_i + nu
         pxy_i = np.arange(h + 1) * nz
         rows = np.concatenate([diag, rate_i, pxy_i])

@@ -25,9 +25,10 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ..errors import ConfigurationError
 from ..team import FloatArray
 from .backend import Backend, Subsolution
-from .casadi_ import nlp_bounds
+from .casadi_ import nlp_bounds, x_row_bounds
 from .clearance import ClearanceModel
 from .problem import INF, ClearanceRows, MpcProblem, Reference
 
@@ -42,6 +43,11 @@ class StructuredNlpBackend(Backend):
     def __init__(self, problem: MpcProblem, clearance: ClearanceModel) -> None:
         super().__init__(problem, clearance)
         self.method = problem.settings.nlp_method
+        if self.method == "sqp-rti" and problem.settings.w_rate > 0:
+            raise ConfigurationError(
+                "nlp_method 'sqp-rti' solves its QPs with HPIPM, whose stage structure cannot "
+                f"couple the inputs of consecutive stages: set w_rate = 0 (is "
+                f"{problem.settings.w_rate:g}) or use nlp_method 'ipopt' or 'fatrop'")
         self._build()
         self._lam_g: FloatArray | None = None
         self._lam_x: FloatArray | None = None
@@ -80,6 +86,7 @@ class StructuredNlpBackend(Backend):
         g, lbg, ubg, ng = [], [], [], []
         lim = pr.rate_limits()
         self._clear_rows: list[slice] = []
+        x_rows: list[np.ndarray] = []  # the rows of X_1..X_H, stage by stage
         count = 0
         # fatrop takes no fixed variables: the initial state is an equality of stage 0
         fix0 = self.method == "fatrop"
@@ -97,6 +104,7 @@ class StructuredNlpBackend(Backend):
                 lbg.append(np.zeros(nz))
                 ubg.append(np.zeros(nz))
             if k >= 1:
+                x_rows.append(np.arange(count, count + n))  # (after the dynamics rows)
                 path.append(pr.arm_x_expr(zs[k]))
                 lbg.append(np.full(n, s.mu))
                 ubg.append(np.full(n, INF))
@@ -112,6 +120,7 @@ class StructuredNlpBackend(Backend):
             count += width
             ng.append(width)
             g += path
+        x_rows.append(np.arange(count, count + n))
         g.append(pr.arm_x_expr(zs[h]))
         lbg.append(np.full(n, s.mu))
         ubg.append(np.full(n, INF))
@@ -119,6 +128,7 @@ class StructuredNlpBackend(Backend):
         self._lbg = np.concatenate(lbg)
         self._ubg = np.concatenate(ubg)
         self._clear_idx = np.concatenate([np.arange(sl.start, sl.stop) for sl in self._clear_rows])
+        self._x_idx = np.concatenate(x_rows)
         params = ca.vertcat(qv, grad, pv, z0p) if fix0 else ca.vertcat(qv, grad, pv)
         self._fix0 = fix0
         nlp = {"x": ws, "p": params, "f": obj, "g": ca.vertcat(*g)}
@@ -128,7 +138,7 @@ class StructuredNlpBackend(Backend):
             # Gauss-Newton: the Hessian of the Lagrangian is the cost's (constant given pv)
             lam_f = ca.SX.sym("lam_f")
             lam_g = ca.SX.sym("lam_g", self.n_g)
-            hess = ca.triu(ca.hessian(obj, ws)[0]) * lam_f
+            hess = ca.hessian(obj, ws)[0] * lam_f  # (symmetric, as sqpmethod requires)
             hess_fn = ca.Function("hess_gn", [ws, nlp["p"], lam_f, lam_g], [hess])
             opts: dict[str, Any] = {
                 "qpsol": "hpipm",
@@ -210,11 +220,13 @@ class StructuredNlpBackend(Backend):
             lbx[: lay.n_z], ubx[: lay.n_z] = -INF, INF
         lbg = self._lbg.copy()
         lbg[self._clear_idx] = lo_c.ravel()
+        ubg = self._ubg.copy()
+        xl, xu = x_row_bounds(pr, z0, ref)  # s_i X_i >= lower_i as bounds on X_i
+        lbg[self._x_idx], ubg[self._x_idx] = np.tile(xl, lay.horizon), np.tile(xu, lay.horizon)
         x0 = np.empty(lay.n_w)
         x0[self.perm] = lay.join(zbar, ubar)
         timing["linearise"] += time.perf_counter() - t
         t = time.perf_counter()
-        ubg = self._ubg
         if self.method == "fatrop":  # fatrop takes infinite bounds as numbers: pass inf
             lbg, ubg = _inf(lbg), _inf(ubg)
             lbx, ubx = _inf(lbx), _inf(ubx)
