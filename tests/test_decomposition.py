@@ -122,7 +122,7 @@ def test_singular_arm_raises_a_dedicated_error() -> None:
     q = random_configuration(np.random.default_rng(4), team.link_lengths)
     # robot 1: choose beta so that X_1 = l1 cos(a) + l2 cos(a + b) = 0 with alpha = pi/2 (cos = 0)
     q[5 + 3], q[5 + 4] = np.pi / 2, 0.0
-    with pytest.raises(SingularityError, match=r"robot 1 .*X_1 = ") as info:
+    with pytest.raises(SingularityError, match=r"robot 2 has X_2 = ") as info:  # 1-based in messages
         decompose(team, q)
     assert info.value.robot == 1
     assert abs(info.value.X) < 1e-12

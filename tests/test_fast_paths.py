@@ -216,16 +216,21 @@ def _plan_offset_by_grid(team, q0, world, velocity, duration, margin=0.05, max_o
         qs[1::5] += off * frame.n[1]
         return bool(world.swept_clearances(qs, *motion).min() >= margin)
 
-    def rollout_ok(off: float) -> bool:
+    # platform pairs start >= margin apart here, so "every clearance >= margin" is the rule
+    assert world.platform_clearances(np.asarray(q0)[None, :])[0] >= margin
+
+    def rollout_ok(off: float) -> bool:  # the simulator's run (dt 0.01 s, control 0.05 s)
         ctrl = OffsetController(team, None, v, duration, offset=off)
-        res = simulate(team, q0, ctrl, duration, dt=0.05, control_period=0.05, world=world,
-                       stop_on_collision=True)
+        res = simulate(team, q0, ctrl, duration, dt=0.01, control_period=0.05, world=world,
+                       stop_on_collision=True, stop_clearance=margin, clearance="minimum")
         return bool(res.completed and res.min_clearance >= margin)
 
-    if swept_ok(0.0):
-        return 0.0
-    steps = np.arange(_OFFSET_STEP, max_offset + 1e-12, _OFFSET_STEP)
     rollouts = 0
+    if swept_ok(0.0):
+        if rollout_ok(0.0):
+            return 0.0
+        rollouts = 1
+    steps = np.arange(_OFFSET_STEP, max_offset + 1e-12, _OFFSET_STEP)
     for j, s in enumerate(steps, start=1):
         for sign in (1.0, -1.0):
             if not swept_ok(sign * s) or (rollouts and j % 5):
@@ -254,7 +259,8 @@ def test_offset_jump_search_matches_the_grid() -> None:
 
 def test_compiled_offset_rollout_matches_the_simulator() -> None:
     """OffsetRollout.clears equals simulate(OffsetController) + margin check, offset by offset,
-    for passing and failing offsets (platform pairs, obstacles, moving obstacles)."""
+    for passing and failing offsets (platform pairs, obstacles, moving obstacles): the rollout is
+    the simulator's run (dt 0.01 s, control period 0.05 s)."""
     verdicts = []
     for sc in _scenarios(8, seed=4):
         team = sc.build_team()
@@ -265,8 +271,10 @@ def test_compiled_offset_rollout_matches_the_simulator() -> None:
         rollout = OffsetRollout(team, world, v, sc.duration)
         for off in (-2.5, -0.8, 0.0, 0.6, 1.9, 4.0):
             ctrl = OffsetController(team, None, v, sc.duration, offset=off)
-            res = simulate(team, q0, ctrl, sc.duration, dt=0.05, control_period=0.05,
-                           world=world, stop_on_collision=True)
+            res = simulate(team, q0, ctrl, sc.duration, dt=0.01, control_period=0.05,
+                           world=world, stop_on_collision=True, stop_clearance=0.05,
+                           clearance="minimum")
+            assert world.platform_clearances(q0[None, :])[0] >= 0.05  # the pair rule is margin
             want = bool(res.completed and res.min_clearance >= 0.05)
             assert rollout.clears(q0, off, 0.05) == want, (sc.name, off)
             verdicts.append(want)

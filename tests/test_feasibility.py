@@ -134,7 +134,8 @@ def test_thesis_scenario_is_feasible_and_reports_the_documented_keys() -> None:
     assert [r.index for r in rep.robots] == [0]  # only platform 1 is in the obstacle's way
     d = rep.to_dict()
     assert {"feasible", "Tc", "robots"} <= set(d)
-    assert {"index", "Y_d", "T1_bar", "T2_bar", "phi_bar1"} <= set(d["robots"][0])
+    assert {"robot", "Y_d", "T1_bar", "T2_bar", "phi_bar1"} <= set(d["robots"][0])
+    assert d["robots"][0]["robot"] == 1  # numbered from 1 in everything a user reads
     # Tc: platform 1 (x = -1.5622) reaches the obstacle (x = 8, radii 0.35 + 0.2) at speed 1
     # with lateral offset 0.0031 m: 9.5622 - sqrt(0.55^2 - 0.0031^2)
     assert rep.Tc == pytest.approx(9.5622 - math.sqrt(0.55**2 - 0.0031**2), abs=1e-3)
@@ -170,14 +171,32 @@ def test_feasible_scenarios_do_not_collide() -> None:
         n_feasible += 1
         m = run_scenario(sc, figures=False).metrics
         assert not m["collided"] and m["success"], (data["obstacles"], m["reason"])
-        assert m["min_clearance"] > 0.0
+        # the plan was checked in closed loop: the margin holds in the simulated run
+        assert m["min_clearance"] >= sc.strategy.margin - 1e-9
     assert n_feasible >= 4 and n_infeasible >= 1  # both verdicts exercised
 
 
 def test_cli_feasibility_json_and_table(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["feasibility", "thesis-reconfiguration", "--json"]) == 0
     d = json.loads(capsys.readouterr().out)
-    assert d["feasible"] is True and d["robots"][0]["index"] == 0
+    assert d["feasible"] is True and d["robots"][0]["robot"] == 1
     assert main(["feasibility", "thesis-reconfiguration"]) == 0
     out = capsys.readouterr().out
     assert "feasible: yes" in out and "T1bar" in out
+    row = out.splitlines()[2].split()
+    assert row[0] == "1" and float(row[2]) == pytest.approx(d["robots"][0]["Y_d"], abs=1e-4)
+    assert out.splitlines()[-1].startswith("T1bar + T2bar = 7.853 s (robot 1) <= Tc")
+
+
+def test_posture_singular_at_t0_is_infeasible() -> None:
+    """Robot 2 with alpha = pi/2, beta = 0: X_2 = (l1 + l2) cos(pi/2) = 0 at t = 0. The
+    simulator would stop there at once, so the test must not answer feasible."""
+    data = load_scenario("thesis-reconfiguration").model_dump(mode="json")
+    data["team"]["q0"][1][3:5] = [math.pi / 2, 0.0]
+    sc = Scenario.model_validate(data)
+    rep = feasibility_test(sc)
+    assert rep.feasible is False and rep.plan is None
+    assert rep.reason.startswith("robot 2 has X_2 = 1.10e-16 m at t = 0 s")
+    assert "singularity" in rep.reason
+    m = run_scenario(sc, figures=False).metrics
+    assert m["status"] == "singularity" and "t = 0.000 s" in m["reason"]

@@ -68,8 +68,10 @@ def test_wall_ends_in_a_recorded_safe_stop() -> None:
     sc = load_scenario("wall")
     out = run_scenario(sc, figures=False)
     m = out.metrics
-    assert m["status"] == "stopped" and not m["success"]
+    # ran without contact but did not arrive; the controller's reason is the run's
+    assert m["status"] == "stalled" and m["simulator_status"] == "stopped" and not m["success"]
     assert m["safe_stop"] and "blocked" in m["safe_stop_reason"]
+    assert m["safe_stop_reason"] in m["reason"]
     assert m["min_clearance"] >= sc.strategy.margin - CLEARANCE_TOL  # stopped in front of it
     assert not m["collided"]
     u = out.result.u

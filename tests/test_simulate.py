@@ -80,7 +80,7 @@ def test_singularity_stops_the_run_with_a_recorded_reason() -> None:
     # u^t on robot 0 drives beta with beta_dot = -X u^t: push X through zero
     res = simulate(team, THESIS_Q0, ConstantInput([0, 0, 0, 0, 0, 2.0, 0, 0]), 10.0)
     assert res.status == "singularity"
-    assert "robot 0" in res.reason
+    assert "robot 1 reached X_1 = " in res.reason  # robots numbered from 1 in messages
     assert res.final_time < 10.0
     assert np.abs(res.X[-1, 0]) < 1e-3 + 1e-2  # stopped at the step that crossed the tolerance
 
@@ -122,3 +122,68 @@ def test_csv_has_one_row_per_control_period(tmp_path) -> None:
     assert len(rows) - 1 == 21  # t = 0, 0.05, ..., 1.0
     assert float(rows[-1][0]) == pytest.approx(1.0)
     assert float(rows[3][1]) == pytest.approx(res.q[10, 0])  # t = 0.10 s is step 10
+
+
+# ------------------------------------------------------------------ issue 12, item 8
+def _world_with_post_at(team: Team, center: list[float]):
+    from npd_mpc.geometry import CylinderObstacle, TeamGeometry, World
+
+    return World(team, TeamGeometry.uniform(3),
+                 [CylinderObstacle(center=tuple(center), radius=0.2, height=0.1)])
+
+
+def test_contact_at_t0_is_reported_at_t0() -> None:
+    """A post (radius 0.2 m, height 0.1 m) 0.25 m from robot 1's platform axis (radius 0.35 m):
+    they overlap by 0.3 m sideways and 0.1 m in height, so the signed distance is -0.1 m (the
+    smaller separating translation). The run ends at t = 0 with no step taken, not one step
+    later."""
+    team = _thesis_team()
+    world = _world_with_post_at(team, [THESIS_Q0[0] + 0.25, THESIS_Q0[1]])
+    ctrl = ConstantInput(np.r_[1.0, np.zeros(7)])
+    res = simulate(team, THESIS_Q0, ctrl, 2.0, world=world, stop_on_collision=True,
+                   clearance="minimum")
+    assert res.status == "collision" and res.final_time == 0.0 and len(res.t) == 1
+    assert res.reason == ("contact (clearance -0.1000 m) at t = 0.000 s: the initial "
+                          "configuration")
+    assert res.min_clearance == pytest.approx(-0.1, abs=1e-12)
+    # without stop_on_collision the contact is recorded and the run goes on
+    res = simulate(team, THESIS_Q0, ctrl, 0.5, world=world)
+    assert res.status == "completed" and res.clearance[0] == pytest.approx(-0.1, abs=1e-12)
+
+
+def test_singular_posture_at_t0_stops_at_t0() -> None:
+    q0 = THESIS_Q0.copy()
+    q0[5 + 3], q0[5 + 4] = np.pi / 2, 0.0  # robot 2: X = (l1 + l2) cos(pi/2) = 0
+    res = simulate(_thesis_team(), q0, ConstantInput(np.r_[1.0, np.zeros(7)]), 1.0)
+    assert res.status == "singularity" and res.final_time == 0.0
+    assert res.reason.startswith("robot 2 has X_2 = 1.10e-16 m (|X| < 0.001 m) at t = 0.000 s")
+
+
+def test_control_period_must_be_a_multiple_of_dt() -> None:
+    from npd_mpc.errors import ConfigurationError
+    from npd_mpc.simulate import steps_per_control_period
+
+    assert steps_per_control_period(0.01, 0.05) == 5  # 0.05 / 0.01 = 5.000000000000001
+    assert steps_per_control_period(0.01, 0.01) == 1
+    assert steps_per_control_period(0.002, 0.1) == 50
+    with pytest.raises(ConfigurationError, match=r"^control_period = 0\.047 s is not a whole "
+                       r"multiple of dt = 0\.01 s; use control_period = 0\.05 s"):
+        steps_per_control_period(0.01, 0.047)
+    with pytest.raises(ConfigurationError, match=r"use control_period = 0\.01 s"):
+        steps_per_control_period(0.01, 0.004)  # below dt: one step is the nearest
+    with pytest.raises(ConfigurationError, match="not a whole multiple"):
+        simulate(_thesis_team(), THESIS_Q0, ConstantInput(np.zeros(8)), 1.0,
+                 control_period=0.047)
+
+
+def test_cli_refuses_a_control_period_off_the_dt_grid(tmp_path, capsys) -> None:
+    from npd_mpc.cli import main
+    from npd_mpc.scenario import load_scenario
+
+    data = load_scenario("thesis-reconfiguration").to_toml().replace(
+        "control_period = 0.05", "control_period = 0.047")
+    path = tmp_path / "odd.toml"
+    path.write_text(data)
+    assert main(["run", str(path), "--out", str(tmp_path / "o"), "--no-figures"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "control_period" in err and "0.05 s" in err

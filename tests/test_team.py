@@ -92,8 +92,8 @@ def test_accepts_an_n_by_5_configuration() -> None:
     ("link_lengths", "match"),
     [
         ([(1.0, 0.8)], "at least 2 robots"),
-        ([(1.0, 0.8), (0.0, 0.5)], r"robot 1 .*must be finite and > 0"),
-        ([(1.0, 0.8), (1.0, -0.5)], r"robot 1 .*must be finite and > 0"),
+        ([(1.0, 0.8), (0.0, 0.5)], r"robot 2 .*must be finite and > 0"),
+        ([(1.0, 0.8), (1.0, -0.5)], r"robot 2 .*must be finite and > 0"),
         ([(1.0, 0.8), (1.0, float("nan"))], "l2 = nan m"),
         ([(1.0, 0.8, 0.3), (1.0, 0.8, 0.3)], r"\(l1, l2\) pairs"),
         ("abc", "list of"),
@@ -109,7 +109,7 @@ def test_bad_teams_are_rejected_with_a_clear_message(link_lengths, match: str) -
     [
         (np.zeros(14), "5N = 15"),
         (np.zeros((3, 4)), "5N = 15"),
-        (np.r_[np.zeros(7), np.nan, np.zeros(7)], r"index 7 \(robot 1, coordinate phi\)"),
+        (np.r_[np.zeros(7), np.nan, np.zeros(7)], r"index 7 \(robot 2, coordinate phi\)"),
         (np.r_[np.zeros(14), np.inf], "non-finite"),
     ],
 )

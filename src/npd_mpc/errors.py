@@ -22,7 +22,8 @@ class SingularityError(NpdMpcError, ArithmeticError):
     Attributes
     ----------
     robot:
-        0-based index of the offending robot.
+        0-based index of the offending robot (the message numbers robots from 1, as the thesis
+        and every user-facing output do).
     X:
         Its body-frame arm coordinate X_i [m].
     """
@@ -32,7 +33,7 @@ class SingularityError(NpdMpcError, ArithmeticError):
         self.X = X
         self.tol = tol
         super().__init__(
-            f"robot {robot} (0-based) has X_{robot} = {X:.3e} m, within {tol:.1e} m of the "
+            f"robot {robot + 1} has X_{robot + 1} = {X:.3e} m, within {tol:.1e} m of the "
             "singularity X = 0 of the xi_x/xi_y modes; keep the end-effector in front of the "
             "platform (X_i > 0), e.g. with the xi_r / xi_t modes, before commanding u_x, u_y"
         )

@@ -12,7 +12,9 @@ speed s [m/s] and heading theta:
     T2bar   = ln(phibar1 / eps2) / (eta s)         (0 if phibar1 <= eps2)               [s]
 
 and the strategy is feasible iff max_i (T1bar_i + T2bar_i) <= Tc, the time of first contact of the
-formation carried rigidly along the commanded velocity. (The thesis has s = 1, theta = 0 and
+formation carried rigidly along the commanded velocity, and a plan exists: one the planner
+admits only if it keeps the margin in the closed-loop run (:func:`plan_reconfiguration`), from a
+posture that is not singular (|X_i| >= x_tol for every robot at T0). (The thesis has s = 1, theta = 0 and
 phi_0 = 0; the term |phi_0 - theta| keeps the bound valid for a platform not yet aligned, since
 the (4.2) term only ever shrinks |phi - theta|.) The test is sufficient, not necessary.
 """
@@ -23,12 +25,17 @@ import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 from .errors import InfeasibleError
-from .strategies.base import ArmCircle, TravelFrame, wrap
-from .strategies.reconfiguration import ReconfigurationPlan, plan_reconfiguration
-from .team import DOF_PER_ROBOT, Team
+from .strategies.base import ArmCircle, TravelFrame, arm_points, wrap
+from .strategies.reconfiguration import (
+    ReconfigurationPlan,
+    hold_in_closed_loop,
+    plan_reconfiguration,
+)
+from .team import DOF_PER_ROBOT, FloatArray, Team
 
 if TYPE_CHECKING:  # pragma: no cover
     from .geometry import World
@@ -37,7 +44,8 @@ if TYPE_CHECKING:  # pragma: no cover
 
 @dataclass(frozen=True)
 class RobotBound:
-    """Bounds of one reconfiguring robot (index 0-based)."""
+    """Bounds of one reconfiguring robot (``index`` 0-based; :meth:`to_dict` and every printed
+    table number robots from 1, as the thesis)."""
 
     index: int
     Y_0: float  # [m]
@@ -50,8 +58,8 @@ class RobotBound:
     eta: float  # [1/m]
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict (the documented keys first)."""
-        return {"index": self.index, "Y_d": self.Y_d, "T1_bar": self.T1_bar,
+        """JSON-ready dict (the documented keys first; ``robot`` numbered from 1)."""
+        return {"robot": self.index + 1, "Y_d": self.Y_d, "T1_bar": self.T1_bar,
                 "T2_bar": self.T2_bar, "phi_bar1": self.phi_bar1, "Y_0": self.Y_0,
                 "X_d": self.X_d, "mu": self.mu, "eta": self.eta}
 
@@ -65,7 +73,8 @@ class FeasibilityReport:
     Tc: float
     robots: list[RobotBound] = field(default_factory=list)
     reason: str = ""
-    #: the reconfiguration the verdict is about (None when none is admissible); not serialised
+    #: the reconfiguration the verdict is about (None when none is admissible; checked in closed
+    #: loop when the verdict is feasible, the rigid sweep's plan otherwise); not serialised
     plan: ReconfigurationPlan | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -74,8 +83,8 @@ class FeasibilityReport:
         return max((r.T1_bar + r.T2_bar for r in self.robots), default=0.0)
 
     def to_dict(self) -> dict[str, Any]:
-        """``{"feasible", "Tc", "robots": [{"index", "Y_d", "T1_bar", "T2_bar", "phi_bar1"}]}``
-        (``Tc`` null when there is no contact), plus ``reason``."""
+        """``{"feasible", "Tc", "robots": [{"robot", "Y_d", "T1_bar", "T2_bar", "phi_bar1"}]}``
+        (``Tc`` null when there is no contact; ``robot`` numbered from 1), plus ``reason``."""
         return {
             "feasible": self.feasible,
             "Tc": self.Tc if math.isfinite(self.Tc) else None,
@@ -102,7 +111,8 @@ def reconfiguration_bounds(
     else:
         if mu <= 0.0:
             raise InfeasibleError(
-                f"robot {index}: X_0 = {X0:.3f} m, X_d = {X_d:.3f} m; the arc must stay in X > 0"
+                f"robot {index + 1}: X_0 = {X0:.3f} m, X_d = {X_d:.3f} m; the arc must stay in "
+                "X > 0"
             )
         t1 = math.log(err / eps1) / (gamma * mu)
         alpha1 = circle.alpha_of_y(Y_d + eps1 * math.copysign(1.0, Y0 - Y_d))
@@ -130,6 +140,9 @@ def feasibility_test(
     duration: float | None = None,
     plan: ReconfigurationPlan | None = None,
     t0: float = 0.0,
+    dt: float | None = None,
+    control_period: float | None = None,
+    x_tol: float = 1e-3,
 ) -> FeasibilityReport:
     """Run the test on a scenario, or on ``(team, q0, world, velocity, params)``.
 
@@ -137,7 +150,10 @@ def feasibility_test(
     :class:`~npd_mpc.scenario.ReconfigurationSettings` for missing keys); ``duration`` [s] is how
     far ahead obstacles matter (default: the scenario's, else 60 s); ``t0`` [s] the start time
     (moving obstacles are taken there). Without ``plan`` the reconfiguration is planned here
-    (:attr:`FeasibilityReport.plan`).
+    (:attr:`FeasibilityReport.plan`) and checked on the closed-loop run with the simulator's
+    ``dt`` and ``control_period`` [s] (default: the scenario's, else 0.01 / 0.05 s); a plan that
+    does not keep the margin there is inadmissible (infeasible, with the reason). A posture with
+    some |X_i| < ``x_tol`` [m] at t0 (the simulator's singularity stop) is infeasible.
     """
     from .scenario import ReconfigurationSettings, Scenario
 
@@ -152,6 +168,8 @@ def feasibility_test(
                  if hasattr(strat, k)}
         params = {**given, **(params or {})}
         duration = sc.duration if duration is None else duration
+        dt = sc.dt if dt is None else dt
+        control_period = sc.control_period if control_period is None else control_period
     else:
         team = scenario_or_team
         if q0 is None or world is None or velocity is None:
@@ -162,20 +180,49 @@ def feasibility_test(
     qq = team.check_q(q0)
     frame = TravelFrame.of(velocity)  # type: ignore[arg-type]
     tc = world.time_to_contact(qq, frame.speed * frame.d, t0=t0, horizon=duration)
+    X0 = arm_points(team, qq)[:, 0]
+    singular = np.flatnonzero(np.abs(X0) < x_tol)
+    if singular.size:
+        i = int(singular[0])
+        return FeasibilityReport(False, tc, [], (
+            f"robot {i + 1} has X_{i + 1} = {X0[i]:.2e} m at t = {t0:g} s, within {x_tol:g} m of "
+            "the singularity X = 0 of the xi_x/xi_y modes: the formation cannot be driven from "
+            "this posture; move the arm first (e.g. with the xi_r / xi_t modes)"))
+    planned = plan is None
     if plan is None:
         try:
             plan = plan_reconfiguration(team, qq, world, frame.speed * frame.d, duration,
-                                        margin=p.margin, mu=p.mu, t0=t0)
+                                        margin=p.margin, mu=p.mu, t0=t0, closed_loop=False)
         except InfeasibleError as e:
             return FeasibilityReport(False, tc, [], str(e))
-    robots = []
-    for i in plan.moving:
-        j = DOF_PER_ROBOT * i
-        robots.append(reconfiguration_bounds(
-            float(team.l1[i]), float(team.l2[i]), float(qq[j + 3]), float(qq[j + 4]),
-            float(plan.Y_d[i]), gamma=p.gamma, eps1=p.eps1, eps2=p.eps2, speed=frame.speed,
-            phi_err0=float(wrap(qq[j + 2] - frame.theta)), index=i,
-        ))
+    report = _verdict(team, qq, frame, p, plan, tc)
+    if planned and report.feasible:  # the bounds hold: does the plan hold in closed loop?
+        try:
+            held = hold_in_closed_loop(
+                team, qq, world, frame.speed * frame.d, duration, plan, margin=p.margin,
+                mu=p.mu, t0=t0, gamma=p.gamma, eps1=p.eps1, dt=0.01 if dt is None else dt,
+                control_period=0.05 if control_period is None else control_period)
+        except InfeasibleError as e:
+            return FeasibilityReport(False, tc, report.robots, str(e))
+        if held is not plan:
+            report = _verdict(team, qq, frame, p, held, tc)
+    return report
+
+
+def _verdict(team: Team, qq: FloatArray, frame: TravelFrame, p: Any, plan: ReconfigurationPlan,
+             tc: float) -> FeasibilityReport:
+    """The bounds of ``plan``'s moving robots against ``tc`` [s]."""
+    robots: list[RobotBound] = []
+    try:
+        for i in plan.moving:
+            j = DOF_PER_ROBOT * i
+            robots.append(reconfiguration_bounds(
+                float(team.l1[i]), float(team.l2[i]), float(qq[j + 3]), float(qq[j + 4]),
+                float(plan.Y_d[i]), gamma=p.gamma, eps1=p.eps1, eps2=p.eps2, speed=frame.speed,
+                phi_err0=float(wrap(qq[j + 2] - frame.theta)), index=i,
+            ))
+    except InfeasibleError as e:
+        return FeasibilityReport(False, tc, robots, str(e), plan=plan)
     report = FeasibilityReport(True, tc, robots, plan=plan)
     if not robots:
         report.reason = "no robot needs to move: the straight path clears every obstacle"
@@ -183,13 +230,13 @@ def feasibility_test(
         worst = max(robots, key=lambda r: r.T1_bar + r.T2_bar)
         report.feasible = bool(report.T_bar <= tc)
         rel = "<=" if report.feasible else ">"
-        report.reason = (f"T1bar + T2bar = {report.T_bar:.3f} s (robot {worst.index}) {rel} "
+        report.reason = (f"T1bar + T2bar = {report.T_bar:.3f} s (robot {worst.index + 1}) {rel} "
                          f"Tc = {tc:.3f} s")
     return report
 
 
 def format_report(report: FeasibilityReport) -> str:
-    """A plain-text table of the report."""
+    """A plain-text table of the report (robots numbered from 1)."""
     lines = [f"feasible: {'yes' if report.feasible else 'no'}   Tc = "
              f"{report.Tc:.3f} s" if math.isfinite(report.Tc) else
              f"feasible: {'yes' if report.feasible else 'no'}   Tc = inf (no contact)"]
@@ -197,7 +244,7 @@ def format_report(report: FeasibilityReport) -> str:
         lines.append(f"{'robot':>5} {'Y_0 [m]':>9} {'Y_d [m]':>9} {'T1bar [s]':>10} "
                      f"{'T2bar [s]':>10} {'phibar1 [rad]':>14}")
         for r in report.robots:
-            lines.append(f"{r.index:>5} {r.Y_0:>9.4f} {r.Y_d:>9.4f} {r.T1_bar:>10.3f} "
+            lines.append(f"{r.index + 1:>5} {r.Y_0:>9.4f} {r.Y_d:>9.4f} {r.T1_bar:>10.3f} "
                          f"{r.T2_bar:>10.3f} {r.phi_bar1:>14.4f}")
     lines.append(report.reason)
     return "\n".join(lines)

@@ -260,10 +260,12 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
     if not fails.empty:
         why = pd.crosstab(fails["strategy"], fails["sim_status"].fillna(fails["outcome"]))
         why.index.name, why.columns.name = "strategy", ""
-        out += ["Why unsuccessful runs failed (simulation status: collision = contact, "
-                "infeasible = the strategy found no admissible plan, stopped = the controller "
-                "ended the run early, e.g. the MPC's safe stop on a blocked path; error, "
-                "timeout as recorded by the runner):", "", markdown_table(why, index=True), ""]
+        out += ["Why unsuccessful runs failed (run status: collision = contact, "
+                "infeasible = the strategy found no admissible plan, stalled = ran without "
+                "contact but did not arrive (the commanded travel or goal within the arrival "
+                "tolerance), e.g. the MPC's safe stop on a blocked path, grasp_lost = grasp "
+                "error above tolerance; error, timeout as recorded by the runner):", "",
+                markdown_table(why, index=True), ""]
     conf = feasibility_confusion(df)
     out += ["## Feasibility test against simulation", ""]
     if conf is None:

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import InfeasibleError
-from .metrics import run_metrics
+from .metrics import command_target, run_metrics
 from .scenario import Scenario
 from .simulate import SimulationResult, simulate
 from .strategies import build_controller
@@ -83,7 +83,9 @@ def run_scenario(scenario: Scenario, strategy: str | None = None, out_dir: str |
             "final_time": 0.0, "wall_time": time.perf_counter() - wall0,
         }
     else:
-        metrics = run_metrics(result, sc.name, kind, sc.command_velocity(), sc.duration)
+        metrics = run_metrics(result, sc.name, kind, sc.command_velocity(), sc.duration,
+                              goal=command_target(sc.command),
+                              arrival_tolerance=sc.command.arrival_tolerance)
         metrics["wall_time"] = time.perf_counter() - wall0
         summary = getattr(controller, "summary", None)
         if callable(summary):

@@ -8,7 +8,8 @@ inputs ``u = (u_x, u_y, u^r_1..N, u^t_1..N)``; the plant integrates the velocity
 with a fixed-step RK4 of step ``dt``, ``u`` held constant over each control period, and, when
 ``grasp_gain > 0``, the grasp-shape control lambda_h = -k (dh/dq xi_h)^T (h - h_d) evaluated
 continuously. The run stops with a recorded reason (never an exception) on a singularity
-(|X_i| < ``x_tol``), a non-finite state, or a controller failure.
+(|X_i| < ``x_tol``), a non-finite state, or a controller failure. Robots are numbered from 1 in
+every recorded reason (as in the thesis); Python indices stay 0-based.
 """
 
 from __future__ import annotations
@@ -45,12 +46,16 @@ class Controller(ABC):
     The simulator calls :meth:`reset` once, then ``controller(t, q)`` every control period; the
     returned ``u`` (2+2N,) is held until the next call. :meth:`info` may report per-step
     diagnostics (solver status, solve time, ...) that the simulator records. A controller that
-    wants the run to end (e.g. a goal reached) sets :attr:`done` to True.
+    wants the run to end (e.g. a goal reached, a safe stop) sets :attr:`done` to True and
+    :attr:`done_reason` to why (one line); the run then ends with status ``"stopped"`` and that
+    reason.
     """
 
     #: Short name used in logs and metrics.
     name: str = "controller"
     done: bool = False
+    #: Why the controller ended the run (one line), set together with :attr:`done`.
+    done_reason: str = ""
 
     def reset(self, t0: float, q0: FloatArray) -> None:  # noqa: B027 - optional hook
         """Called once before the first step."""
@@ -162,6 +167,25 @@ class SimulationResult:
 
 
 ClearanceMode = Literal["every_step", "minimum"]
+
+
+def steps_per_control_period(dt: float, control_period: float) -> int:
+    """The number of plant steps ``dt`` [s] in one ``control_period`` [s]: a whole number >= 1
+    (to 1e-9 relative). Raises :class:`~npd_mpc.errors.ConfigurationError` (one line, with the
+    nearest valid value) otherwise; the scenario schema calls it to refuse such files."""
+    if not (math.isfinite(dt) and math.isfinite(control_period) and dt > 0
+            and control_period > 0):
+        raise ConfigurationError(
+            f"dt and control_period must be finite and > 0 s; got {dt:g} s, {control_period:g} s"
+        )
+    ratio = control_period / dt
+    n = max(1, round(ratio))
+    if abs(ratio - n) > 1e-9 * max(1.0, ratio):
+        raise ConfigurationError(
+            f"control_period = {control_period:g} s is not a whole multiple of dt = {dt:g} s; "
+            f"use control_period = {n * dt:.6g} s (the nearest multiple) or change dt"
+        )
+    return n
 
 
 def rk4_expr(qdot: ca.Function, q: ca.SX, u: ca.SX, dt: float) -> ca.SX:
@@ -334,11 +358,12 @@ def simulate(
     ----------
     team, q0: the team and its initial configuration (5N,).
     controller: returns mode inputs every ``control_period`` [s].
-    duration: simulated time [s]. dt: RK4 step [s]; ``control_period`` is rounded to a multiple.
+    duration: simulated time [s]. dt: RK4 step [s]; ``control_period`` [s] must be a whole
+        multiple of ``dt`` (:func:`steps_per_control_period`; a ConfigurationError otherwise).
     grasp_gain: k of the grasp-shape control (0 disables it); h_d: desired grasp (default h(q0)).
     world: if given, the minimum clearance is recorded; with ``stop_on_collision`` the run ends at
         the first step whose clearance is below ``stop_clearance`` [m] (default 0: contact; status
-        ``"collision"``).
+        ``"collision"``), the initial configuration included (then at t = ``t0``, no step taken).
     clearance: ``"every_step"`` evaluates the exact clearance at every step; ``"minimum"`` only
         where it can matter (see :class:`_ClearanceLog`): contact detection and
         :attr:`SimulationResult.min_clearance` stay exact, other steps of
@@ -349,13 +374,14 @@ def simulate(
     qk = team.check_q(q0)
     if not (duration > 0 and dt > 0 and control_period > 0):
         raise ConfigurationError(
-            f"duration, dt and control_period must be > 0 s; got {duration}, {dt}, {control_period}"
+            f"duration, dt and control_period must be > 0 s; got {float(duration):g}, "
+            f"{float(dt):g}, {float(control_period):g}"
         )
+    ratio = steps_per_control_period(dt, control_period)
     if clearance not in ("every_step", "minimum"):
         raise ConfigurationError(f"clearance must be 'every_step' or 'minimum', got {clearance!r}")
     if not math.isfinite(stop_clearance):
-        raise ConfigurationError(f"stop_clearance must be finite [m], got {stop_clearance}")
-    ratio = max(1, round(control_period / dt))
+        raise ConfigurationError(f"stop_clearance must be finite [m], got {stop_clearance:g}")
     n_steps = int(math.ceil(duration / dt - 1e-9))
     hd = team.grasp_map(qk) if h_d is None else np.asarray(h_d, dtype=float)
     plant = _Plant(team, dt, hd, grasp_gain)
@@ -366,9 +392,10 @@ def simulate(
     x_blocks = [num.arm_body(qk)[0].copy()[None, :]]
     u_runs: list[tuple[FloatArray, int]] = []  # (u, number of steps it was applied)
     log = None
+    initial_hit = None
     if world is not None:
         log = _ClearanceLog(world, clearance, stop_clearance if stop_on_collision else None)
-        log.add(qk[None, :], np.array([t0]))  # an initial contact is recorded, not a stop
+        initial_hit = log.add(qk[None, :], np.array([t0]))  # contact at t0 ends the run there
     n_done = 0  # integration steps recorded
     ctrl_idx: list[int] = []
     infos: list[dict[str, Any]] = []
@@ -378,12 +405,31 @@ def simulate(
     label = progress if isinstance(progress, str) else controller.name
     bar = tqdm(total=n_steps, desc=label, unit="step", delay=2.0, disable=not progress, leave=False)
     try:
-        controller.reset(t0, qk.copy())
+        if initial_hit is not None:
+            assert log is not None
+            what = "contact" if stop_clearance == 0.0 else f"below {stop_clearance:g} m"
+            status = "collision"
+            reason = (f"{what} (clearance {log.hit_value:.4f} m) at t = {t0:.3f} s: the initial "
+                      "configuration")
+            n_steps = 0
+        elif np.any(np.abs(x_blocks[0][0]) < x_tol):
+            X = x_blocks[0][0]
+            i = int(np.flatnonzero(np.abs(X) < x_tol)[0])
+            status = "singularity"
+            reason = (f"robot {i + 1} has X_{i + 1} = {X[i]:.2e} m (|X| < {x_tol:g} m) at "
+                      f"t = {t0:.3f} s: the initial configuration is singular for the xi_x/xi_y "
+                      "modes")
+            n_steps = 0
+        else:
+            controller.reset(t0, qk.copy())
         while n_done < n_steps:
             k = n_done
             t = t0 + k * dt
             if controller.done:
-                status, reason = "stopped", f"controller {controller.name} finished at t = {t:.3f} s"
+                why = controller.done_reason or str(getattr(controller, "safe_stop_reason", ""))
+                status = "stopped"
+                reason = f"controller {controller.name} finished at t = {t:.3f} s" + (
+                    f": {why}" if why else "")
                 break
             try:
                 u = np.asarray(controller(t, qk.copy()), dtype=float).reshape(-1)
@@ -437,7 +483,7 @@ def simulate(
                 i = int(np.flatnonzero(np.abs(X) < x_tol)[0])
                 status = "singularity"
                 reason = (
-                    f"robot {i} (0-based) reached X = {X[i]:.2e} m (|X| < {x_tol:g} m) at "
+                    f"robot {i + 1} reached X_{i + 1} = {X[i]:.2e} m (|X| < {x_tol:g} m) at "
                     f"t = {ts[end - 1]:.3f} s: the xi_x/xi_y modes are singular there"
                 )
                 break

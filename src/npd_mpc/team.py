@@ -219,7 +219,7 @@ class Team:
         if not np.all(np.isfinite(ll)) or np.any(ll <= 0.0):
             bad = int(np.argwhere(~(np.isfinite(ll) & (ll > 0)))[0, 0])
             raise ConfigurationError(
-                f"robot {bad} (0-based) has link lengths l1 = {ll[bad, 0]:g} m, l2 = {ll[bad, 1]:g} m; "
+                f"robot {bad + 1} has link lengths l1 = {ll[bad, 0]:g} m, l2 = {ll[bad, 1]:g} m; "
                 "both must be finite and > 0"
             )
         self._ll = ll
@@ -293,7 +293,7 @@ class Team:
         if not np.all(np.isfinite(arr)):
             k = int(np.argwhere(~np.isfinite(arr))[0, 0])
             raise ConfigurationError(
-                f"q has a non-finite entry {arr[k]} at index {k} (robot {k // DOF_PER_ROBOT}, "
+                f"q has a non-finite entry {arr[k]} at index {k} (robot {k // DOF_PER_ROBOT + 1}, "
                 f"coordinate {COORDINATE_NAMES[k % DOF_PER_ROBOT]})"
             )
         return arr

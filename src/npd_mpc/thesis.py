@@ -49,7 +49,7 @@ def _measured_t1_t2(result: SimulationResult, metrics: dict, sc: Scenario) -> st
     eps2 = getattr(sc.strategy, "eps2", 1e-2)
     parts = []
     for r in metrics.get("feasibility", {}).get("robots", []):
-        i = r["index"]
+        i = r["robot"] - 1  # numbered from 1 in the report
         t1 = metrics["switch_times"][i]
         if t1 is None:
             continue
@@ -57,7 +57,7 @@ def _measured_t1_t2(result: SimulationResult, metrics: dict, sc: Scenario) -> st
         phi = np.abs(wrap(result.q[:, 5 * i + 2] - theta))
         after = np.flatnonzero((result.t >= t1) & (phi <= eps2))
         t2 = float(result.t[after[0]] - t1) if after.size else float("inf")
-        parts.append(f"robot {i}: T1 = {t1:.2f} s (bound {r['T1_bar']:.2f} s, switch checked "
+        parts.append(f"robot {i + 1}: T1 = {t1:.2f} s (bound {r['T1_bar']:.2f} s, switch checked "
                      f"every control period), T2 = {t2:.2f} s (bound {r['T2_bar']:.2f} s)")
     return "; ".join(parts) or "no robot moved"
 

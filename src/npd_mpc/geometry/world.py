@@ -181,7 +181,7 @@ class World:
         if not math.isfinite(arr.sum()) and not np.all(np.isfinite(arr)):
             k = int(np.argwhere(~np.isfinite(arr))[0, 0])
             raise GeometryError(
-                f"q has a non-finite entry {arr[k]} at index {k} (robot {k // DOF_PER_ROBOT}); "
+                f"q has a non-finite entry {arr[k]} at index {k} (robot {k // DOF_PER_ROBOT + 1}); "
                 "positions must be finite"
             )
         return arr

@@ -130,11 +130,17 @@ class TeamSpec(_Spec):
 # ---------------------------------------------------------------------------------- command
 class CommandSpec(_Spec):
     """The commanded object motion: constant ``velocity`` [m/s] (non-zero), and optionally a
-    ``goal`` [m] or ``waypoints`` [m] (used by the MPC; the analytic strategies ignore them)."""
+    ``goal`` [m] or ``waypoints`` [m] (used by the MPC; the analytic strategies ignore them).
+
+    ``arrival_tolerance`` [m]: how close a run must come to arriving to succeed
+    (:func:`npd_mpc.metrics.judge_run`): the final distance to the goal (or the last waypoint),
+    or the shortfall of the object's along-track progress against the commanded travel
+    (speed x duration). Default: 0.1 m for a goal, 20 % of the commanded travel otherwise."""
 
     velocity: Vec2
     goal: Vec2 | None = None
     waypoints: list[Vec2] | None = None
+    arrival_tolerance: Positive | None = None  # [m]
 
     @model_validator(mode="after")
     def _nonzero(self) -> CommandSpec:

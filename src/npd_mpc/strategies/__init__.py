@@ -54,12 +54,15 @@ def build_controller(scenario: Scenario, kind: str | None = None, *, team: Team 
         from .offset import OffsetController
 
         return OffsetController(team, world, v, sc.duration, margin=s.margin, k=s.k,
-                                side=s.side, max_offset=s.max_offset)
+                                side=s.side, max_offset=s.max_offset, dt=sc.dt,
+                                control_period=sc.control_period)
     if s.kind == "reconfiguration":
         from .reconfiguration import ReconfigurationController
 
         return ReconfigurationController(team, world, v, sc.duration, gamma=s.gamma, eps1=s.eps1,
-                                         mu=s.mu, margin=s.margin)
+                                         mu=s.mu, margin=s.margin, dt=sc.dt,
+                                         control_period=sc.control_period)
     from .auto import AutoController
 
-    return AutoController(team, world, v, sc.duration, s)
+    return AutoController(team, world, v, sc.duration, s, dt=sc.dt,
+                          control_period=sc.control_period)

@@ -23,9 +23,10 @@ class AutoController(Controller):
     name = "auto"
 
     def __init__(self, team: Team, world: World, velocity: Any, duration: float,
-                 settings: Any) -> None:
+                 settings: Any, *, dt: float = 0.01, control_period: float = 0.05) -> None:
         self.team, self.world, self.velocity, self.duration = team, world, velocity, duration
         self.s = settings
+        self.dt, self.control_period = dt, control_period  # the run's (the plan is checked on it)
         self.choice = ""
         self.report: FeasibilityReport | None = None
         self.inner: Controller | None = None
@@ -36,17 +37,20 @@ class AutoController(Controller):
         params = {k: getattr(s, k) for k in ("gamma", "eps1", "eps2", "mu", "margin")}
         # the test plans the reconfiguration itself (and reports why when none is admissible)
         self.report = feasibility_test(self.team, q0, self.world, self.velocity, params,
-                                       duration=self.duration, t0=t0)
+                                       duration=self.duration, t0=t0, dt=self.dt,
+                                       control_period=self.control_period)
         plan = self.report.plan
         if plan is not None and self.report.feasible:
             self.choice = "reconfiguration"
             self.inner = ReconfigurationController(
                 self.team, self.world, self.velocity, self.duration, gamma=s.gamma, eps1=s.eps1,
-                mu=s.mu, margin=s.margin, plan=plan)
+                mu=s.mu, margin=s.margin, plan=plan, dt=self.dt,
+                control_period=self.control_period)
         elif s.fallback == "offset":
             self.choice = "offset"
             self.inner = OffsetController(self.team, self.world, self.velocity, self.duration,
-                                          margin=s.margin, k=s.k)
+                                          margin=s.margin, k=s.k, dt=self.dt,
+                                          control_period=self.control_period)
         else:
             self.choice = "potential"
             self.inner = PotentialController(self.team, self.world, self.velocity,

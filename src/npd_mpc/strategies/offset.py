@@ -18,69 +18,78 @@ from numpy.typing import ArrayLike
 from ..errors import InfeasibleError
 from ..geometry import World
 from ..geometry.sweep import LateralSweep
-from ..simulate import Controller, rk4_expr
-from ..team import FloatArray, NumericFunction, Team
+from ..simulate import Controller, steps_per_control_period
+from ..team import FloatArray, Team
 from .base import TravelFrame, ee_points, settled_configuration
+from .rollout import RolloutCheck, StepCheck, compiled_chunk
 
 _OFFSET_STEP = 0.01  # [m] resolution of the lateral-offset search
-_ROLLOUT_DT = 0.05  # [s] step of the closed-loop check of a candidate offset
+_CHUNK_PERIODS = 20  # control periods per compiled rollout evaluation
+
+
+def _law(q: ca.SX, aux: ca.SX, p: ca.SX, sym: Any, n: int) -> tuple[ca.SX, ca.SX]:
+    """:meth:`OffsetController.__call__` in CasADi: p = (k, v_x, v_y, n_x, n_y, y_target)."""
+    pc = ca.sum2(sym.ee_positions(q)) / n
+    lat = -p[0] * (p[3] * pc[0] + p[4] * pc[1] - p[5])
+    return ca.vertcat(p[1] + lat * p[3], p[2] + lat * p[4], ca.DM.zeros(2 * n)), aux
 
 
 class OffsetRollout:
     """Closed-loop rollouts of :class:`OffsetController` (no world in the loop: the law only
-    needs q) with the full model, RK4 steps of ``dt`` = control period, checked against
-    ``world``: the same run as :func:`~npd_mpc.simulate.simulate` with ``stop_on_collision``,
-    but the controller and plant compiled together into one CasADi evaluation per ``chunk``
-    steps, and the clearance checked exactly only where its compiled bound is below the margin.
+    needs q) on the simulator's plant (:mod:`.rollout`: the law and the plant compiled into one
+    CasADi evaluation per chunk of control periods, every plant step of ``dt`` checked):
+    the same run as :func:`~npd_mpc.simulate.simulate` with ``dt`` and ``control_period``.
     """
 
     def __init__(self, team: Team, world: World, velocity: ArrayLike, duration: float, *,
-                 k: float = 1.0, t0: float = 0.0, dt: float = _ROLLOUT_DT, chunk: int = 20,
+                 k: float = 1.0, t0: float = 0.0, dt: float = 0.01, control_period: float = 0.05,
                  x_tol: float = 1e-3) -> None:
         self.team, self.world, self.k, self.t0, self.dt = team, world, float(k), float(t0), dt
         self.frame = TravelFrame.of(velocity)
-        self.n_steps = int(math.ceil(duration / dt - 1e-9))
-        self.chunk, self.x_tol = chunk, x_tol
-        self._fns: dict[int, NumericFunction] = {}
+        self.ratio = steps_per_control_period(dt, control_period)
+        self.n_steps = int(math.ceil(duration / dt - 1e-9))  # as simulate
+        self.x_tol = x_tol
+        self.steps = StepCheck(team, world, dt)
+        n = team.n_robots
+        self._fn = compiled_chunk(team, dt, self.ratio, _CHUNK_PERIODS, "offset",
+                                  lambda q, a, p: _law(q, a, p, team.sym, n), 0, 6)
 
-    def _fn(self, m: int) -> NumericFunction:
-        fn = self._fns.get(m)
-        if fn is None:
-            team, dt, fr, sym = self.team, self.dt, self.frame, self.team.sym
-            q, y = ca.SX.sym("q", team.n_q), ca.SX.sym("y")
-            pc = ca.sum2(sym.ee_positions(q)) / team.n_robots
-            lat = -self.k * (ca.dot(ca.DM(fr.n), pc) - y)
-            u = ca.vertcat(fr.speed * ca.DM(fr.d) + lat * ca.DM(fr.n), ca.DM.zeros(2 * team.n_robots))
-            qn = rk4_expr(sym.qdot_locked, q, u, dt)
-            step = ca.Function("offset_step", [q, y], [qn, sym.arm_body(qn)[0, :].T])
-            qm, ym = ca.MX.sym("q", team.n_q), ca.MX.sym("y")
-            outs = step.mapaccum("offset_rollout", m).call([qm, ca.repmat(ym, 1, m)])
-            fn = self._fns[m] = NumericFunction(ca.Function("offset_chunk", [qm, ym], outs))
-        return fn
+    def check(self, q0: FloatArray, offset: float, margin: float) -> RolloutCheck:
+        """Roll out to ``offset`` [m] from ``q0``: ok iff the run reaches its end with every
+        body-obstacle clearance >= ``margin`` [m], every platform pair >= min(margin, its
+        clearance at T0) and no singularity."""
+        w, team, n = self.world, self.team, self.team.n_robots
+        q = team.check_q(q0)
+        c0 = w.min_clearance_obstacles(q, self.t0)
+        if c0 < margin:
+            return RolloutCheck(False, c0, self.t0, "at the start, " + self.steps.what(q, self.t0))
+        plat0 = float(w.platform_clearances(q[None, :])[0])
+        pair_margin = min(margin, plat0)
+        fr = self.frame
+        y = float(fr.lateral(ee_points(team, q).mean(axis=0))) + offset
+        params = np.array([self.k, *(fr.speed * fr.d), *fr.n, y])
+        robots = np.arange(n)
+        lower, done, per = min(c0, plat0), 0, _CHUNK_PERIODS * self.ratio
+        while done < self.n_steps:
+            s_out, q_out, x_out = self._fn.call_all(q, params)
+            m = min(per, self.n_steps - done)
+            qs = q_out.T.reshape(per, team.n_q)[:m]
+            xs = x_out.T.reshape(per, n)[:m]
+            ts = self.t0 + self.dt * np.arange(done + 1, done + m + 1)
+            bad = ~np.isfinite(qs).all(axis=1) | (np.abs(xs) < self.x_tol).any(axis=1)
+            if bad.any():  # stops the run: never "completed"
+                return RolloutCheck(False, math.nan, float(ts[int(np.argmax(bad))]),
+                                    "a singular arm (|X_i| < x_tol) or a non-finite state")
+            fail, low = self.steps.check(qs, ts, margin, pair_margin, robots, obj=True)
+            if fail is not None:
+                return fail
+            lower = min(lower, low)
+            q, done = s_out[:, -1].copy(), done + m
+        return RolloutCheck(True, lower)
 
     def clears(self, q0: FloatArray, offset: float, margin: float) -> bool:
-        """True if the rollout to ``offset`` [m] from ``q0`` runs to the end with every clearance
-        (platform pairs included) >= ``margin`` [m] and no singularity."""
-        w, n_q = self.world, self.team.n_q
-        if w.min_clearance(q0, self.t0) < margin:
-            return False
-        y = float(self.frame.lateral(ee_points(self.team, q0).mean(axis=0))) + offset
-        q, done = q0, 0
-        while done < self.n_steps:
-            m = min(self.chunk, self.n_steps - done)
-            qs, xs = self._fn(m).call_all(q, y)
-            qs, xs = qs.reshape(n_q, m).T, xs.reshape(self.team.n_robots, m).T
-            if not np.isfinite(qs).all() or (np.abs(xs) < self.x_tol).any():
-                return False  # stops the run: never "completed"
-            ts = self.t0 + self.dt * np.arange(done + 1, done + m + 1)
-            lb, plat = w.clearance_bounds(qs, ts)
-            if (plat < margin).any():
-                return False
-            for j in np.flatnonzero(lb < margin).tolist():
-                if w.min_clearance_obstacles(qs[j], float(ts[j])) < margin:
-                    return False
-            q, done = qs[-1].copy(), done + m
-        return True
+        """True if :meth:`check` passes."""
+        return self.check(q0, offset, margin).ok
 
 
 class _SideScan:
@@ -137,13 +146,16 @@ class _SideScan:
 
 def plan_offset(team: Team, q0: ArrayLike, world: World, velocity: ArrayLike, duration: float, *,
                 margin: float = 0.05, side: str = "auto", max_offset: float = 10.0,
-                k: float = 1.0, t0: float = 0.0) -> float:
+                k: float = 1.0, t0: float = 0.0, dt: float = 0.01,
+                control_period: float = 0.05) -> float:
     """Smallest lateral offset [m] (positive = left of the travel direction, on a 1 cm grid) that
     clears every obstacle by ``margin``: candidates must pass the rigid sweep of the formation at
-    that offset (exact, :class:`~npd_mpc.geometry.sweep.LateralSweep`) and then a closed-loop
-    rollout of :class:`OffsetController` (full model, 50 ms steps; the platforms trail their
-    end-effectors while the formation moves sideways). After a failed rollout only every 5th cm
-    is rolled out. Raises :class:`InfeasibleError` if none within ``max_offset``."""
+    that offset (exact, :class:`~npd_mpc.geometry.sweep.LateralSweep`) and then the closed-loop
+    rollout of :class:`OffsetController` on the simulator's plant with ``dt`` and
+    ``control_period`` [s] (:class:`OffsetRollout`; the platforms trail their end-effectors
+    while the formation moves sideways, and turn to the travel heading), so the accepted offset
+    keeps ``margin`` in that run. After a failed rollout only every 5th cm is rolled out. Raises
+    :class:`InfeasibleError` if none within ``max_offset``."""
     frame = TravelFrame.of(velocity)
     v = frame.speed * frame.d
     q = settled_configuration(team, q0, frame.theta)
@@ -153,20 +165,22 @@ def plan_offset(team: Team, q0: ArrayLike, world: World, velocity: ArrayLike, du
     steps = np.arange(_OFFSET_STEP, max_offset + 1e-12, _OFFSET_STEP)
     signs = {"left": (1.0,), "right": (-1.0,), "auto": (1.0, -1.0)}[side]
     scans = [_SideScan(sweep, sign, steps, margin) for sign in signs]
-    if scans[0].next_clear(0) == 0:
-        return 0.0
-
     # the platforms trail their end-effectors while the formation moves sideways, so check the
-    # actual closed-loop motion (full model, coarse steps) rather than a rigid sweep
-    rollout = OffsetRollout(team, world, v, duration, k=k, t0=t0)
+    # actual closed-loop motion (the simulator's run) rather than a rigid sweep
+    rollout = OffsetRollout(team, world, v, duration, k=k, t0=t0, dt=dt,
+                            control_period=control_period)
     qq = team.check_q(q0)
 
     def rollout_ok(off: float) -> bool:
         return rollout.clears(qq, off, margin)
 
+    rollouts = 0
+    if scans[0].next_clear(0) == 0:
+        if rollout_ok(0.0):
+            return 0.0
+        rollouts = 1
     # candidates in order of magnitude, left before right at equal magnitude
     nxt = [scan.next_clear(1) for scan in scans]
-    rollouts = 0
     while True:
         live = [(j, order) for order, j in enumerate(nxt) if j is not None]
         if not live:
@@ -195,13 +209,15 @@ class OffsetController(Controller):
 
     def __init__(self, team: Team, world: World | None, velocity: ArrayLike, duration: float, *,
                  margin: float = 0.05, k: float = 1.0, side: str = "auto",
-                 max_offset: float = 10.0, offset: float | None = None) -> None:
+                 max_offset: float = 10.0, offset: float | None = None, dt: float = 0.01,
+                 control_period: float = 0.05) -> None:
         self.team, self.world = team, world
         self.velocity = np.asarray(velocity, dtype=float)
         self.frame = TravelFrame.of(self.velocity)
         self.duration = float(duration)
         self.margin, self.k, self.side, self.max_offset = margin, k, side, max_offset
         self.offset = offset
+        self.dt, self.control_period = dt, control_period  # the run's (the plan is checked on it)
         self.y_target = 0.0
 
     def reset(self, t0: float, q0: FloatArray) -> None:
@@ -209,7 +225,8 @@ class OffsetController(Controller):
         if self.offset is None:
             self.offset = 0.0 if self.world is None else plan_offset(
                 self.team, q0, self.world, self.velocity, self.duration, margin=self.margin,
-                side=self.side, max_offset=self.max_offset, k=self.k, t0=t0)
+                side=self.side, max_offset=self.max_offset, k=self.k, t0=t0, dt=self.dt,
+                control_period=self.control_period)
         pc = ee_points(self.team, q0).mean(axis=0)
         self.y_target = float(self.frame.lateral(pc)) + self.offset
 
