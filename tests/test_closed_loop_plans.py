@@ -96,7 +96,7 @@ def test_the_rollout_is_the_simulated_run() -> None:
     assert not check.ok
     assert check.t == pytest.approx(res.t[k], abs=1e-12)
     assert check.clearance == pytest.approx(res.clearance[k], abs=SAME)
-    assert "robot 1's platform" in check.what
+    assert "robot 1's platform" in roll.steps.explain(check)
 
 
 def test_four_robots_diagonal_keeps_its_margin() -> None:

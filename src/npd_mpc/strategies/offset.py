@@ -21,10 +21,9 @@ from ..geometry.sweep import LateralSweep
 from ..simulate import Controller, steps_per_control_period
 from ..team import FloatArray, Team
 from .base import TravelFrame, ee_points, settled_configuration
-from .rollout import RolloutCheck, StepCheck, compiled_chunk
+from .rollout import Rollout, RolloutCheck, StepCheck
 
 _OFFSET_STEP = 0.01  # [m] resolution of the lateral-offset search
-_CHUNK_PERIODS = 20  # control periods per compiled rollout evaluation
 
 
 def _law(q: ca.SX, aux: ca.SX, p: ca.SX, sym: Any, n: int) -> tuple[ca.SX, ca.SX]:
@@ -51,8 +50,8 @@ class OffsetRollout:
         self.x_tol = x_tol
         self.steps = StepCheck(team, world, dt)
         n = team.n_robots
-        self._fn = compiled_chunk(team, dt, self.ratio, _CHUNK_PERIODS, "offset",
-                                  lambda q, a, p: _law(q, a, p, team.sym, n), 0, 6)
+        self._roll = Rollout(team, dt, self.ratio, self.n_steps, "offset",
+                             lambda q, a, p: _law(q, a, p, team.sym, n), 0, 6)
 
     def check(self, q0: FloatArray, offset: float, margin: float) -> RolloutCheck:
         """Roll out to ``offset`` [m] from ``q0``: ok iff the run reaches its end with every
@@ -69,13 +68,9 @@ class OffsetRollout:
         y = float(fr.lateral(ee_points(team, q).mean(axis=0))) + offset
         params = np.array([self.k, *(fr.speed * fr.d), *fr.n, y])
         robots = np.arange(n)
-        lower, done, per = min(c0, plat0), 0, _CHUNK_PERIODS * self.ratio
-        while done < self.n_steps:
-            s_out, q_out, x_out = self._fn.call_all(q, params)
-            m = min(per, self.n_steps - done)
-            qs = q_out.T.reshape(per, team.n_q)[:m]
-            xs = x_out.T.reshape(per, n)[:m]
-            ts = self.t0 + self.dt * np.arange(done + 1, done + m + 1)
+        lower = min(c0, plat0)
+        for done, qs, xs, _ in self._roll.chunks(q, params):
+            ts = self.t0 + self.dt * np.arange(done + 1, done + len(qs) + 1)
             bad = ~np.isfinite(qs).all(axis=1) | (np.abs(xs) < self.x_tol).any(axis=1)
             if bad.any():  # stops the run: never "completed"
                 return RolloutCheck(False, math.nan, float(ts[int(np.argmax(bad))]),
@@ -84,7 +79,6 @@ class OffsetRollout:
             if fail is not None:
                 return fail
             lower = min(lower, low)
-            q, done = s_out[:, -1].copy(), done + m
         return RolloutCheck(True, lower)
 
     def clears(self, q0: FloatArray, offset: float, margin: float) -> bool:

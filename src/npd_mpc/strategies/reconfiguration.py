@@ -52,14 +52,13 @@ from .base import (
     swept_clearances,
     wrap,
 )
-from .rollout import RolloutCheck, StepCheck, compiled_chunk
+from .rollout import Rollout, RolloutCheck, StepCheck
 
 _TARGET_STEP = 0.005  # [m] resolution of the Y_i^d search
 _PATH_SAMPLES = 8  # intermediate arm poses checked against the other platforms
 #: Sweep margins above ``margin`` [m] tried, in order, when the plan of the previous one fails
 #: its closed-loop check (the transient of the reference batch's failures cost < 5 mm).
 EXTRA_SWEEP_MARGINS = (0.0, 0.01, 0.02, 0.04, 0.08)
-_CHUNK_PERIODS = 20  # control periods per compiled rollout evaluation
 
 
 @dataclass
@@ -129,8 +128,8 @@ class ReconfigurationRollout:
         self.owners = body_robot(world)
         self.steps = StepCheck(team, world, dt)
         n = team.n_robots
-        self._fn = compiled_chunk(team, dt, self.ratio, _CHUNK_PERIODS, "reconfiguration",
-                                  lambda q, a, p: _law(q, a, p, team.sym, n), n, 4 + n)
+        self._roll = Rollout(team, dt, self.ratio, self.n_steps, "reconfiguration",
+                             lambda q, a, p: _law(q, a, p, team.sym, n), n, 4 + n)
 
     def _rho(self, q: FloatArray) -> FloatArray:
         """Per robot, the farthest horizontal distance [m] of its bodies from its end-effector."""
@@ -207,19 +206,13 @@ class ReconfigurationRollout:
         robots = np.flatnonzero(transient)
         params = np.concatenate([self.v, [self.gamma, self.eps1], np.where(active, yd, 0.0)])
         state = np.concatenate([q, active.astype(float)])
-        done, per_chunk = 0, _CHUNK_PERIODS * self.ratio
         t_end = self.t0 + self.n_steps * self.dt
-        while done < self.n_steps:
-            if not state[team.n_q :].any():  # every u^r latched off: certify the rest
-                t = self.t0 + done * self.dt
-                tail = self._tail(state[: team.n_q], t, t_end - t, margin, pair_margin)
-                if tail is not None:
-                    return RolloutCheck(True, min(lower, tail))
-            s_out, q_out, x_out = self._fn.call_all(state, params)
-            m = min(per_chunk, self.n_steps - done)
-            qs = q_out.T.reshape(per_chunk, team.n_q)[:m]
-            xs = x_out.T.reshape(per_chunk, n)[:m]
-            ts = self.t0 + self.dt * np.arange(done + 1, done + m + 1)
+        tail = self._tail(q, self.t0, t_end - self.t0, margin, pair_margin) if not active.any() \
+            else None
+        if tail is not None:  # nothing moves its arm: certified without rolling out
+            return RolloutCheck(True, min(lower, tail))
+        for done, qs, xs, after in self._roll.chunks(state, params):
+            ts = self.t0 + self.dt * np.arange(done + 1, done + len(qs) + 1)
             bad = ~np.isfinite(qs).all(axis=1) | (np.abs(xs) < self.x_tol).any(axis=1)
             if bad.any():
                 j = int(np.argmax(bad))
@@ -229,8 +222,13 @@ class ReconfigurationRollout:
             if fail is not None:
                 return fail
             lower = min(lower, low)
-            state = s_out[:, -1].copy()
-            done += m
+            reached = done + len(qs)
+            if reached < self.n_steps and not after[team.n_q :].any():
+                # every u^r latched off: certify the rest
+                t = self.t0 + reached * self.dt
+                tail = self._tail(after[: team.n_q], t, t_end - t, margin, pair_margin)
+                if tail is not None:
+                    return RolloutCheck(True, min(lower, tail))
         return RolloutCheck(True, lower)
 
 
@@ -415,8 +413,9 @@ def hold_in_closed_loop(
     first, c = tried[0]
     best = max((ch.clearance for _, ch in tried if math.isfinite(ch.clearance)), default=math.nan)
     raised = ", ".join(f"{x:g}" for x in extras[1 : len(tried)])
-    at = (f"{c.what} comes to {c.clearance:.4f} m at t = {c.t:.2f} s"
-          if math.isfinite(c.clearance) else f"{c.what} at t = {c.t:.2f} s")
+    what = rollout.steps.explain(c)
+    at = (f"{what} comes to {c.clearance:.4f} m at t = {c.t:.2f} s"
+          if math.isfinite(c.clearance) else f"{what} at t = {c.t:.2f} s")
     raise InfeasibleError(
         f"the reconfiguration the rigid sweep admits ({_targets(first)}) does not keep the "
         f"margin {margin:g} m in closed loop: {at}"
