@@ -7,7 +7,8 @@ table; writes nothing into the repository.
 For every generated scenario (``npd_mpc.families.generate_batch``; never seed 0, the reference
 batch) and strategy, one run through :func:`npd_mpc.run.run_scenario` (no files). Reported per
 strategy: runs, successes, runs that made contact, runs that ended below the strategy's margin
-(no contact), refused plans (``status`` infeasible), the mean wall time of a run and the mean time
+(no contact), refused plans (``status`` infeasible), plans whose certified closed-loop clearance
+bound exceeds the simulated minimum (must be 0), the mean wall time of a run and the mean time
 of the planning step (``plan_reconfiguration`` alone for ``reconfiguration``, the feasibility test,
 which plans, for ``auto``) [ms]. For ``auto``: how often it chose reconfiguration.
 """
@@ -81,6 +82,9 @@ def main() -> None:
                 contacts.append(f"{g.scenario_id}/{kind}: {m['reason']}")
             elif m.get("min_clearance") is not None and m["min_clearance"] < margin - 1e-9:
                 st["below_margin"] += 1
+            cl = (m.get("plan") or {}).get("closed_loop_clearance")
+            if cl is not None and m.get("min_clearance") is not None:
+                st["bound_above_run"] += cl > m["min_clearance"] + 1e-9  # must stay 0
             if kind == "auto":
                 st["chose_reconfiguration"] += m.get("auto_choice") == "reconfiguration"
             st["min_clearance"] = min(st.get("min_clearance", np.inf),
@@ -88,13 +92,14 @@ def main() -> None:
                                       else np.inf)
     print(f"{len(scenarios)} scenarios ({a.families}, round robin over the families, seed {a.seed})\n")
     print("| strategy | runs | success | contact | below margin | refused | auto chose reconf. "
-          "| run [ms] | planning [ms] |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          "| certified bound above the run | run [ms] | planning [ms] |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for kind, st in stats.items():
         n = st["runs"]
         print(f"| {kind} | {n:.0f} | {st['success']:.0f} | {st['contact']:.0f} | "
               f"{st['below_margin']:.0f} | {st['infeasible']:.0f} | "
-              f"{st['chose_reconfiguration']:.0f} | {1e3 * st['wall'] / n:.1f} | "
+              f"{st['chose_reconfiguration']:.0f} | {st['bound_above_run']:.0f} | "
+              f"{1e3 * st['wall'] / n:.1f} | "
               f"{1e3 * st['plan'] / n:.1f} |")
     if a.list and contacts:
         print("\ncontacts:\n" + "\n".join(contacts))

@@ -57,7 +57,9 @@ from .rollout import Rollout, RolloutCheck, StepCheck
 _TARGET_STEP = 0.005  # [m] resolution of the Y_i^d search
 _PATH_SAMPLES = 8  # intermediate arm poses checked against the other platforms
 #: Sweep margins above ``margin`` [m] tried, in order, when the plan of the previous one fails
-#: its closed-loop check (the transient of the reference batch's failures cost < 5 mm).
+#: its closed-loop check: the transient costs ~1 mm where the platforms have settled before the
+#: obstacle (four-robots-diagonal: 0.8 mm, held at +0.01 m) and up to ~8 cm where they are still
+#: turning (family scenarios of the reference batch held only at +0.08 m).
 EXTRA_SWEEP_MARGINS = (0.0, 0.01, 0.02, 0.04, 0.08)
 
 
