@@ -16,7 +16,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("scenario", help="scenario file or built-in scenario name")
     p.add_argument("--json", action="store_true",
-                   help='print {"feasible", "Tc", "robots": [...]} as JSON (robots 0-based)')
+                   help='print {"feasible", "Tc", "robots": [...]} as JSON (robots numbered from 1)')
     p.set_defaults(func=main)
 
 
