@@ -141,5 +141,5 @@ def test_batch_report_counts_stalled_runs(tmp_path: Path) -> None:
     text = (tmp_path / "summary.md").read_text()
     table = text[text.index("Why unsuccessful runs failed"):]
     assert "stalled = ran without contact but did not arrive" in table
-    header, _, row = table.split("\n\n")[1].splitlines()[:3]
+    header, _, row = [ln for ln in table.splitlines() if ln.startswith("|")][:3]
     assert "stalled" in header and row.startswith("| potential") and "| 4 |" in row

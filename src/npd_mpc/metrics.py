@@ -24,7 +24,7 @@ GRASP_TOLERANCE = 1e-4  # [m]
 #: ran to the end are <= 10 % short (34 runs), a potential-field detour round one obstacle 13 %
 #: (thesis-potential) to 24 % (slower detours in the tests, which then count as stalled), while
 #: runs that stop in front of an obstacle are >= 25 % short (298 of the 300 potential-field runs
-#: without contact; the MPC's safe stops >= 31 %); the wall of issue 12 is 81 % short.
+#: without contact; the MPC's safe stops >= 31 %); the built-in wall scenario is 81 % short.
 TRAVEL_TOLERANCE_FRACTION = 0.2
 #: Default arrival tolerance of a goal [m] (twice the MPC's default ``goal_tolerance``).
 GOAL_TOLERANCE = 0.1  # [m]
