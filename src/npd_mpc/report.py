@@ -447,10 +447,11 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
         why = pd.crosstab(fails["strategy"], fails["sim_status"].fillna(fails["outcome"]))
         why.index.name, why.columns.name = "strategy", ""
         out += ["## Why unsuccessful runs failed", "",
-                "Simulation status: collision = contact, infeasible = the strategy found no "
-                "admissible plan, stopped = the controller ended the run early (e.g. the MPC's "
-                "safe stop on a blocked path), stalled = the team stopped making progress; "
-                "error, timeout as recorded by the runner.", "",
+                "Run status: collision = contact, infeasible = the strategy found no admissible "
+                "plan, stalled = ran without contact but did not arrive (the commanded travel or "
+                "goal within the arrival tolerance), e.g. the MPC's safe stop on a blocked path, "
+                "grasp_lost = grasp error above tolerance; error, timeout as recorded by the "
+                "runner.", "",
                 markdown_table(why, index=True), ""]
         if "safe_stop_reason" in fails.columns:
             reasons = fails["safe_stop_reason"].dropna()

@@ -200,11 +200,20 @@ class TeamSpec(_Spec):
 # ---------------------------------------------------------------------------------- command
 class CommandSpec(_Spec):
     """The commanded object motion: constant ``velocity`` [m/s] (non-zero), and optionally a
-    ``goal`` [m] or ``waypoints`` [m] (used by the MPC; the analytic strategies ignore them)."""
+    ``goal`` [m] or ``waypoints`` [m] (used by the MPC; the analytic strategies ignore them).
+
+    ``arrival_tolerance`` [m]: how close a run must come to arriving to succeed
+    (:func:`npd_mpc.metrics.judge_run`): the final distance to the goal (or the last waypoint),
+    or the shortfall of the object's along-track progress against the commanded travel
+    (speed x duration). Default: 0.1 m for a goal, 20 % of the commanded travel otherwise."""
 
     velocity: Vec2 = _d("Commanded object velocity (u_x, u_y) [m/s], non-zero.")
     goal: Vec2 | None = _d("Goal of the object centre (x, y) [m] (MPC only).", None)
     waypoints: list[Vec2] | None = _d("Waypoints of the object centre [m] (MPC only).", None)
+    arrival_tolerance: Positive | None = _d(
+        "How far short of the commanded travel (velocity command) or from the goal a run may "
+        "end and still count as arrived [m] (default: 20 % of the travel; 0.1 m for a goal).",
+        None)
 
     @model_validator(mode="after")
     def _nonzero(self) -> CommandSpec:
@@ -363,6 +372,13 @@ class Scenario(_Spec):
             raise ValueError(
                 f"@control_period: {self.control_period:g} s must be >= dt ({self.dt:g} s)"
             )
+        from ..errors import ConfigurationError
+        from ..simulate import steps_per_control_period
+
+        try:
+            steps_per_control_period(self.dt, self.control_period)
+        except ConfigurationError as e:
+            raise ValueError(f"@control_period: {e}") from None
         _step_limits(self.duration, self.dt, len(self.team.link_lengths))
         return self
 
