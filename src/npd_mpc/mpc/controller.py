@@ -315,7 +315,8 @@ class MpcController(Controller):
         else:
             w_c = s.w_line_contour if c.kind == "line" else s.w_contour
             ref = route_reference(
-                pr, z, self._now, c.route, c.speed, self._u_prev, w_contour=w_c, w_lag=s.w_lag,
+                pr, z, self._now, c.route, self._carrot_speed(c, z), self._u_prev,
+                w_contour=w_c, w_lag=s.w_lag,
                 x_sign=sign, x_lower=lower, end="stop" if self.targets else "continue",
                 posture=c.posture,
             )
@@ -353,9 +354,22 @@ class MpcController(Controller):
             c.plan_u, c.plan_z, c.plan_t = res.u, res.z, t
         c.score = self._score(c, res, ref) if c.usable else math.inf
 
+    def _carrot_speed(self, c: Candidate, z: FloatArray) -> float:
+        """The speed of the candidate's reference point along its route [m/s]: its route speed,
+        raised (up to ``route_speed_max`` times the command and 0.95 u_max) when the rest of the
+        route could not be covered in the time left at that speed (it catches up after being
+        held back)."""
+        s = self.settings
+        left = self._t0 + self.duration - self._now
+        rest = float(c.route.length) - float(np.asarray(c.route.project(z[:2])).reshape(()))
+        need = rest / left if left > 1e-6 else 0.0
+        cap = max(min(s.route_speed_max * self.speed, 0.95 * s.u_max), self.speed)
+        return float(min(max(c.speed, need), cap))
+
     def _score(self, c: Candidate, res: SolveResult, ref: Reference) -> float:
         """Estimated arrival time [s] at the end of the candidate's route from the plan's last
-        state, plus SLACK_PENALTY per metre of slack."""
+        state at the commanded speed (the same for every route, so a longer route costs more),
+        plus SLACK_PENALTY per metre of slack."""
         pr = self.problem
         assert pr is not None and res.z is not None
         t_h = float(pr.stage_times[-1])
@@ -364,7 +378,7 @@ class MpcController(Controller):
             return math.inf  # "free" only when nothing else is usable
         s_h = float(np.asarray(c.route.project(res.z[-1, :2])).reshape(()))
         rest = max(float(c.route.length) - s_h, 0.0)
-        return t_h + rest / max(c.speed, 1e-6) + slack
+        return t_h + rest / max(self.speed, 1e-6) + slack
 
     def _schedule(self) -> list[Candidate]:
         """The candidates to solve now: all when none is active (or the active one was not
