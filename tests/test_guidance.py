@@ -38,6 +38,9 @@ def cylinder(x: float, y: float, r: float, h: float = 2.0) -> dict:
 
 
 def plan_of(sc, t: float = 0.0, settings: GuidanceSettings | None = None, **kw):
+    """The guidance's plan; the visibility-graph routes only (no offset candidate) unless the
+    settings say otherwise."""
+    settings = settings or GuidanceSettings(offset_candidate=False)
     team = sc.build_team()
     world = sc.build_world(team)
     q = sc.q0_array()
@@ -169,7 +172,7 @@ def test_low_obstacle_dilates_by_platforms_only():
     around (centre - platform offset) over the heading range, and a tall one dilates more."""
     centre = np.array([7.0, 3.0])
     r_o = 0.3
-    narrow = GuidanceSettings(heading_spread=0.1)  # a tight footprint: a sharp comparison
+    narrow = GuidanceSettings(heading_spread=0.1, offset_candidate=False)  # a tight footprint: a sharp comparison
     low = plan_of(thesis_with([cylinder(*centre, r_o, h=0.1)]), settings=narrow)
     tall = plan_of(thesis_with([cylinder(*centre, r_o, h=2.0)]), settings=narrow)
     g, plan, team, world, q = low
@@ -374,7 +377,8 @@ def test_target_inside_c_obstacle_moves_beyond_it():
 def test_start_inside_c_obstacle_escapes():
     """Closer than margin + inflation (but not touching): the route first leaves the C-obstacle."""
     sc = thesis_with([cylinder(1.2, 0.0, 0.3)], duration=10.0)
-    g, plan, team, world, q = plan_of(sc, settings=GuidanceSettings(inflation=0.5))
+    g, plan, team, world, q = plan_of(sc, settings=GuidanceSettings(inflation=0.5,
+                                                                    offset_candidate=False))
     assert world.min_clearance(q) > 0.0
     assert any(c.contains(shapely.Point(plan.start)) for c in plan.c_obstacles)
     detours = [r for r in plan.routes if r.kind != "line"]
@@ -433,3 +437,27 @@ def test_draw_guidance(tmp_path):
     assert any(lab.startswith("1. line") for lab in labels)
     ax.figure.savefig(tmp_path / "g.png")
     assert (tmp_path / "g.png").stat().st_size > 0
+
+
+def test_offset_candidate_is_the_offset_strategys_path() -> None:
+    """For a velocity command the guidance also offers the thesis's lateral-offset path: the
+    offset plan_offset finds (checked on its closed-loop rollout), approached as
+    y_d (1 - exp(-k t)) at the commanded along-track speed; none for a goal."""
+    from npd_mpc.strategies.offset import plan_offset
+
+    sc = thesis_with([cylinder(7.0, -0.2, 1.0)], duration=16.0)
+    g, plan, team, world, q = plan_of(sc, settings=GuidanceSettings())
+    offs = [r for r in plan.routes if r.label.startswith("offset")]
+    assert len(offs) == 1
+    route = offs[0]
+    y_d = plan_offset(team, q, world, sc.command_velocity(), sc.duration, margin=MARGIN)
+    assert route.label == f"offset {abs(y_d):.2f} m {'left' if y_d > 0 else 'right'}"
+    p0 = route.points[0]
+    for t in (0.0, 1.0, 3.0, 16.0):  # along +x at 1 m/s, lateral y_d (1 - e^-t)
+        x = p0[0] + t
+        s_ = route.project([x, p0[1] + y_d * (1 - math.exp(-t))])
+        assert route.point(s_) == pytest.approx([x, p0[1] + y_d * (1 - math.exp(-t))], abs=2e-3)
+    # a goal: no offset candidate (the strategy follows a velocity command)
+    g2 = Guidance(team, world, GuidanceSettings(), margin=MARGIN, velocity=[1.0, 0.0],
+                  duration=16.0, goal=[16.0, 0.0])
+    assert not any(r.label.startswith("offset") for r in g2.plan(q, 0.0).routes)

@@ -56,6 +56,7 @@ from ..team import DOF_PER_ROBOT, Team
 from .footprint import posture_key
 from .homotopy import Frame, barrier_mask, wrap
 from .line import LineCandidate
+from .offset import OffsetCandidate
 from .route import Route
 from .scene import Scene, StaticPart
 from .settings import GuidanceSettings
@@ -214,6 +215,9 @@ class Guidance:
         self._statics: dict[tuple[float, float], StaticPart] = {}
         self._range: tuple[float, float] | None = None  # the heading range to search first
         self._line = LineCandidate(team, world, self.settings, self.feasibility_params)
+        self._offset = (OffsetCandidate(team, world, self.velocity, self.duration, self.margin,
+                                        self.settings.offset_gain)
+                        if self.settings.offset_candidate and not self.targets else None)
 
     # ------------------------------------------------------------------ static part
     @property
@@ -324,6 +328,11 @@ class Guidance:
             routes = [r for r in routes if not (r.kind == "direct" and float(
                 np.max(line.distance(r.points))) <= self.settings.line_tolerance)]
             routes.append(line)
+        offset = self._offset.route(qq, t) if self._offset is not None else None
+        if offset is not None and not any(r.kind == "direct" for r in routes):
+            offset.cost = max(offset.length - float(offset.project(p)), 0.0) \
+                + float(offset.distance(p))
+            routes.append(offset)
         routes = _sort(routes)
         if not routes:
             reason = reason or "no route reaches the target"
@@ -469,10 +478,17 @@ class Guidance:
 
 
 def _sort(routes: list[Route]) -> list[Route]:
-    """By cost; routes within 1e-6 m of each other by label (a deterministic order)."""
+    """By cost; routes within 1e-6 m of each other by label (a deterministic order). Labels
+    are made unique (" (2)", ...): two routes may pass every blocker on the same sides and still
+    differ about an obstacle that does not block the straight segment."""
     out = sorted(routes, key=lambda r: r.cost)
     for _ in range(len(out)):
         for k in range(len(out) - 1):
             if abs(out[k].cost - out[k + 1].cost) < 1e-6 and out[k + 1].label < out[k].label:
                 out[k], out[k + 1] = out[k + 1], out[k]
+    seen: dict[str, int] = {}
+    for r in out:
+        seen[r.label] = seen.get(r.label, 0) + 1
+        if seen[r.label] > 1:
+            r.label = f"{r.label} ({seen[r.label]})"
     return out

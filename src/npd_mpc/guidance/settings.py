@@ -79,6 +79,16 @@ class GuidanceSettings(BaseModel):
         description="Offer the 'line' candidate (runs the analytic feasibility test, tens to "
         "hundreds of ms on the first plan).",
     )
+    offset_candidate: bool = Field(
+        default=True,
+        description="For a velocity command, also offer the path of the thesis's lateral-offset "
+        "strategy (planned once, checked on its closed-loop rollout) as a route.",
+    )
+    offset_gain: float = Field(
+        default=1.0,
+        gt=0.0,
+        description="Lateral gain k of that offset path [1/s] (the offset strategy's default).",
+    )
     line_tolerance: float = Field(
         default=0.3,
         gt=0.0,

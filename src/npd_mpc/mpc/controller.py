@@ -255,9 +255,11 @@ class MpcController(Controller):
         old = {c.label: c for c in self.candidates}
         kept: list[Candidate] = []
         for route in plan.routes:
-            c = old.pop(route.label, None)
-            if c is None and route.kind != "line":
-                c = self._same_route(route, old)
+            c = old.get(route.label)
+            if c is not None and (route.kind == "line" or self._route_gap(c, route) < ROUTE_MATCH):
+                old.pop(route.label)
+            else:
+                c = self._same_route(route, old) if route.kind != "line" else None
             if c is None:
                 c = self._new_candidate(route.label, route.kind, route)
             elif c is self.active and c.kind == "line":
@@ -287,16 +289,21 @@ class MpcController(Controller):
         one within ``ROUTE_MATCH`` metres over the next stretch, which keeps its name, plan
         and warm start."""
         best, best_d = None, ROUTE_MATCH
-        pts = _stretch(route)
         for c in old.values():
-            if c.route is None or c.kind == "line" or not hasattr(c.route, "distance"):
-                continue
-            d = float(np.max(c.route.distance(pts)))
+            d = self._route_gap(c, route)
             if d < best_d:
                 best, best_d = c, d
         if best is not None:
             old.pop(best.label)
         return best
+
+    @staticmethod
+    def _route_gap(c: Candidate, route: Any) -> float:
+        """Largest distance [m] of ``route``'s next stretch from candidate ``c``'s route (inf
+        when ``c`` has none or is the line)."""
+        if c.route is None or c.kind == "line" or not hasattr(c.route, "distance"):
+            return math.inf
+        return float(np.max(c.route.distance(_stretch(route))))
 
     def _warm_up(self, fresh: list[Candidate], z: FloatArray, t: float) -> None:
         """Solve each new candidate once, so that its solver set-up (allocation, first
