@@ -52,7 +52,9 @@ def test_big_cylinder_is_passed_round(y: float) -> None:
     m = run_scenario(sc, figures=False).metrics
     _check(m)
     route = m["mpc_route"]
-    assert route["initial"] != "free" and "obstacle 1" in route["initial"]
+    # a detour of the guidance: a visibility-graph route round obstacle 1, or the offset path
+    assert route["initial"] != "free" and ("obstacle 1" in route["initial"]
+                                           or route["initial"].startswith("offset"))
     assert route["n_switches"] == 0  # the choice is stable
     if y == -0.2:  # the case of the issue: the plain MPC ends in its "path blocked" safe stop
         plain = run_scenario(_thesis_with([_tall_cylinder(7.0, y, 1.0)], guided=False),
@@ -78,8 +80,11 @@ def test_the_guide_avoids_a_route_blocked_further_on() -> None:
     sc = _thesis_with([_tall_cylinder(6.0, 0.3, 1.0), wall], duration=16.0)
     m = run_scenario(sc, figures=False).metrics
     _check(m)
-    assert m["mpc_route"]["initial"].startswith("right")
-    assert all(not r.startswith("left") for r in m["mpc_route"]["applied"])
+    def side(label: str) -> str:
+        return "left" if "left" in label.split(",")[0] else "right"
+
+    assert side(m["mpc_route"]["initial"]) == "right"
+    assert all(side(r) == "right" for r in m["mpc_route"]["applied"])
 
 
 def test_a_start_behind_the_platform_is_solved_quickly() -> None:

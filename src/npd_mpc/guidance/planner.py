@@ -329,7 +329,7 @@ class Guidance:
                 np.max(line.distance(r.points))) <= self.settings.line_tolerance)]
             routes.append(line)
         offset = self._offset.route(qq, t) if self._offset is not None else None
-        if offset is not None and not any(r.kind == "direct" for r in routes):
+        if offset is not None:
             offset.cost = max(offset.length - float(offset.project(p)), 0.0) \
                 + float(offset.distance(p))
             routes.append(offset)
