@@ -173,6 +173,7 @@ class MpcController(Controller):
         self._x_sign: FloatArray | None = None
         self._now = 0.0
         self._t0 = 0.0
+        self._pc = np.zeros(2)
 
     def reset(self, t0: float, q0: FloatArray) -> None:
         """Fix the grasp from ``q0``, build the problem and backend (once per grasp) and the
@@ -330,10 +331,21 @@ class MpcController(Controller):
         ref.x_sign, ref.x_lower = sign, lower
         return ref
 
+    def _near(self, c: Candidate) -> bool:
+        """Whether candidate ``c``'s route passes within ``switch_reach`` of the object centre
+        (only such routes are solved for comparison)."""
+        if c.route is None or self.model is None or not hasattr(c.route, "distance"):
+            return True
+        return float(c.route.distance(self._pc)) <= self.settings.switch_reach
+
     def _solve(self, c: Candidate, z: FloatArray, t: float, target: FloatArray | None) -> None:
-        """Solve candidate ``c`` from (z, t) and score it."""
+        """Solve candidate ``c`` from (z, t) and score it (the active one with the full
+        iteration budget, the others with ``alternative_max_iter``)."""
         pr, s = self.problem, self.settings
         assert pr is not None
+        if hasattr(c.backend, "iteration_cap"):
+            compare_only = self.active is not None and c is not self.active
+            c.backend.iteration_cap = s.alternative_max_iter if compare_only else s.osqp_max_iter
         ref = self._reference(c, z, target)
         default = np.zeros((pr.horizon, self.team.n_u))
         default[:, :2] = ref.v_ref
@@ -397,7 +409,8 @@ class MpcController(Controller):
         out = [act]
         if act.kind == "line" or self.settings.candidates_per_step < 2:
             return out
-        others = [c for c in self.candidates if c is not act and c.kind != "free"]
+        others = [c for c in self.candidates if c is not act and c.kind != "free"
+                  and self._near(c)]
         for _ in range(self.settings.candidates_per_step - 1):
             if not others:
                 break
@@ -448,6 +461,7 @@ class MpcController(Controller):
             self._replan(t, q)  # timed separately (guidance_time_ms)
         t_call = time.perf_counter()
         z = self.model.z_from_q(q)
+        self._pc = z[:2]
         target = self._target(z[:2])
         if target is not None:
             d = target - z[:2]

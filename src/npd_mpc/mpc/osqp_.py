@@ -98,6 +98,9 @@ class OsqpBackend(Backend):
         self.accept_residual = 10.0 * s.osqp_eps
         #: solves that stopped at the iteration or time budget (accepted or not)
         self.budget_stops = 0
+        #: ADMM iterations the next solve may take (the guided MPC lowers it for the candidates
+        #: it only compares: ``alternative_max_iter``; such a solve is not retried)
+        self.iteration_cap = int(s.osqp_max_iter)
 
     def reset(self) -> None:
         """Drop the OSQP workspace and warm-start data."""
@@ -155,12 +158,14 @@ class OsqpBackend(Backend):
         solver = self._solver
         assert solver is not None
         n_rows = qp.A.shape[0]
+        if int(solver.settings.max_iter) != self.iteration_cap:
+            solver.update_settings(max_iter=self.iteration_cap)
         solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(n_rows))
         res = solver.solve(raise_error=False)
         iters = int(res.info.iter)
         left = self.time_limit - (time.perf_counter() - t_start)
         if (_STATUS.get(str(res.info.status)) != "solved" and self._y is not None
-                and left > 0.25 * self.time_limit):
+                and left > 0.25 * self.time_limit and self.iteration_cap >= self.options["max_iter"]):
             # stale duals or an adapted rho can stall ADMM: retry once from the primal guess
             # alone with the initial rho, within what is left of the budget
             solver.update_settings(rho=self.problem.settings.osqp_rho, time_limit=left)

@@ -147,6 +147,19 @@ class MpcSettings(ValidatedModel):
         description="Candidates solved per MPC step: the active one and the others in turn "
         "(all of them when none is usable).",
     )
+    alternative_max_iter: int = Field(
+        default=25,
+        ge=5,
+        description="ADMM iteration cap of the candidates solved only for comparison (not the "
+        "active one; OSQP backend): a route far from the current plan is a hard QP and not a "
+        "switch worth its time.",
+    )
+    switch_reach: float = Field(
+        default=2.0,
+        gt=0.0,
+        description="Routes farther than this from the object centre [m] are not solved for "
+        "comparison (they are solved when the active candidate fails).",
+    )
     replan_period: float = Field(
         default=1.0,
         gt=0.0,
