@@ -28,13 +28,13 @@ from typing import Any
 
 import numpy as np
 
-_nb: Any
+_nb: Any = None
 try:  # pragma: no cover - exercised by the environment
-    import numba as _nb
+    import numba
 
+    _nb = numba
     AVAILABLE = True
 except ImportError:  # pragma: no cover
-    _nb = None
     AVAILABLE = False
 
 __all__ = ["AVAILABLE", "assemble_rows", "prism_distance", "stage_pairs", "warm_up"]

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -20,7 +21,7 @@ from ..team import FloatArray
 from .clearance import ClearanceModel
 from .problem import ClearanceRows, MpcProblem, Reference
 
-__all__ = ["Backend", "SolveResult", "Subsolution"]
+__all__ = ["Backend", "SolveResult", "Subsolution", "stage_index"]
 
 #: Statuses a solve can end with. ``solved`` and ``inaccurate`` give a usable plan.
 OK_STATUSES = ("solved", "inaccurate")
@@ -89,6 +90,18 @@ class SolveResult:
         }
 
 
+def stage_index(shift: int | np.ndarray, stages: int, horizon: int) -> np.ndarray:
+    """For a block of ``stages`` per-stage entries (``horizon`` or ``horizon + 1``), the old
+    stage each new stage takes its warm start from: ``shift`` is a number of stages (a uniform
+    grid) or the (H,) map of :func:`npd_mpc.mpc.candidates.problem_shift`; clamped at the end."""
+    if np.ndim(shift) == 0:
+        return np.minimum(np.arange(stages) + int(shift), stages - 1)
+    idx = np.asarray(shift, dtype=np.int64).reshape(horizon)
+    if stages == horizon + 1:
+        idx = np.concatenate([idx, [horizon]])
+    return np.minimum(idx[:stages], stages - 1)
+
+
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
@@ -127,10 +140,12 @@ class Backend(ABC):
         ubar: FloatArray,
         iterations: int = 1,
         tolerance: float = 1e-4,
+        callback: Callable[[int, float], None] | None = None,
     ) -> SolveResult:
         """Solve from state ``z0`` at time ``t0`` [s], starting at the guess (zbar, ubar).
 
         ``zbar`` (H+1, n_z) should start at z0 (a rollout of ``ubar`` is a good guess).
+        ``callback(iteration, step)`` is called after each outer iteration (progress display).
         """
         pr = self.problem
         lay = pr.layout
@@ -154,6 +169,8 @@ class Backend(ABC):
             zz, uu, _ = lay.split(sub.w)
             step = max(float(np.max(np.abs(zz - zbar))), float(np.max(np.abs(uu - ubar))))
             zbar, ubar = zz.copy(), uu.copy()
+            if callback is not None:
+                callback(sqp, step)
             if step < tolerance:
                 break
         if w_best is None or rows is None:

@@ -16,39 +16,13 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-import scipy.sparse as sp
 
-from ..errors import ConfigurationError
 from ..team import FloatArray
-from .backend import Backend, Subsolution
+from .backend import Backend, Subsolution, stage_index
 from .clearance import ClearanceModel
 from .problem import INF, ClearanceRows, MpcProblem, Reference
 
-__all__ = ["IpoptBackend", "nlp_bounds", "pattern_values", "upper_pattern"]
-
-
-def upper_pattern(m: sp.spmatrix) -> sp.csc_matrix:
-    """The upper triangle of ``m`` (CSC, sorted indices): the pattern of the Hessian values."""
-    u = sp.triu(sp.csc_matrix(m), format="csc")
-    u.sort_indices()
-    return u
-
-
-def pattern_values(m: sp.spmatrix, pattern: sp.csc_matrix) -> FloatArray:
-    """The values of ``m``'s upper triangle at the nonzeros of ``pattern`` (ConfigurationError if
-    ``m`` has a nonzero outside it)."""
-    u = upper_pattern(m)
-    if u.nnz == pattern.nnz and np.array_equal(u.indptr, pattern.indptr) and np.array_equal(
-            u.indices, pattern.indices):
-        return u.data
-    # the same entries in a different storage (explicit zeros dropped, ...): look them up
-    full = sp.csc_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
-                         shape=pattern.shape)
-    if (abs(u) - abs(u).multiply(full)).count_nonzero():
-        raise ConfigurationError(
-            "the cost Hessian has nonzeros outside the pattern fixed when the NLP was built")
-    return np.asarray(u[pattern.indices, np.repeat(np.arange(pattern.shape[1]),
-                                                    np.diff(pattern.indptr))]).ravel()
+__all__ = ["IpoptBackend", "nlp_bounds"]
 
 _OK = {"Solve_Succeeded": "solved", "Solved_To_Acceptable_Level": "inaccurate"}
 _INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
@@ -83,9 +57,9 @@ class IpoptBackend(Backend):
         zs = [w[lay.z(k)] for k in range(h + 1)]
         us = [w[lay.u(k)] for k in range(h)]
         ss = w[lay.s0 :]
-        # the cost Hessian's nonzeros (upper triangle, the fixed pattern of problem.P) are
-        # parameters: their values may change from solve to solve (see _hessian_values)
-        pu = upper_pattern(pr.P)
+        # the cost Hessian's nonzeros (upper triangle, the fixed pattern problem.P_pattern) are
+        # parameters: the guided references change them from solve to solve
+        pu = pr.P_pattern
         self._p_pattern = pu
         pv = ca.SX.sym("pv", pu.nnz)
         rows = pu.indices
@@ -95,7 +69,7 @@ class IpoptBackend(Backend):
         rk4 = pr.model.sym["rk4"]
         dyn, xs, rates, clear = [], [], [], []
         for k in range(h):
-            dyn.append(zs[k + 1] - rk4(zs[k], us[k], pr.step))
+            dyn.append(zs[k + 1] - rk4(zs[k], us[k], float(pr.steps[k])))
             xs.append(pr.arm_x_expr(zs[k + 1]))
             rates.append(pr.rates_expr(zs[k], us[k]))
             gk = ca.reshape(grad[k * kp * nz : (k + 1) * kp * nz], nz, kp).T  # (R, n_z)
@@ -147,21 +121,18 @@ class IpoptBackend(Backend):
         self._ubg_fixed = np.concatenate([np.zeros(h * nz), np.full(h * n, INF), np.tile(lim, h)])
 
     def _hessian_values(self, ref: Reference) -> FloatArray:
-        """The cost Hessian's upper-triangle values for this solve, in the pattern of
-        ``problem.P``: from ``problem.cost_hessian(ref)`` when the problem has one (a cost that
-        changes per solve), else ``problem.P``."""
-        pr = self.problem
-        fn = getattr(pr, "cost_hessian", None)
-        m = fn(ref) if callable(fn) else pr.P
-        return pattern_values(m, self._p_pattern)
+        """The cost Hessian's upper-triangle values for this solve (``problem.cost_hessian``,
+        in the pattern ``problem.P_pattern`` the NLP was built with)."""
+        return self.problem.cost_hessian(ref).data
 
     def reset(self) -> None:
         """Forget the warm start."""
         self._x = self._lam_g = self._lam_x = None
 
-    def shift_duals(self, m: int) -> None:
-        """Shift the stored multipliers by ``m`` stages (the primal guess is passed per solve)."""
-        if self._lam_g is None or m <= 0:
+    def shift_duals(self, m: int | np.ndarray) -> None:
+        """Shift the stored multipliers by ``m`` stages, or by the stage map ``m`` (H,) (the
+        primal guess is passed per solve; see :func:`~npd_mpc.mpc.backend.stage_index`)."""
+        if self._lam_g is None or (np.ndim(m) == 0 and int(m) <= 0):
             return
         pr = self.problem
         lay = pr.layout
@@ -169,9 +140,7 @@ class IpoptBackend(Backend):
         per = {"dynamics": lay.n_z, "arm_x": pr.n, "rates": 4 * pr.n, "clearance": lay.k_pairs}
         for name, sl in self._g_blocks.items():
             seg = self._lam_g[sl].reshape(h, per[name])
-            mm = min(m, h)
-            seg[: h - mm] = seg[mm:].copy()
-            seg[h - mm :] = seg[h - 1]
+            seg[:] = seg[stage_index(m, h, h)]
         if self._lam_x is not None:
             lx = self._lam_x
             for start, stages, width in (
@@ -180,9 +149,7 @@ class IpoptBackend(Backend):
                 (lay.s0, h, lay.k_pairs),
             ):
                 seg = lx[start : start + stages * width].reshape(stages, width)
-                mm = min(m, stages)
-                seg[: stages - mm] = seg[mm:].copy()
-                seg[stages - mm :] = seg[stages - 1]
+                seg[:] = seg[stage_index(m, stages, h)]
 
     def _bounds(
         self, z0: FloatArray, zbar: FloatArray, ubar: FloatArray
@@ -209,6 +176,9 @@ class IpoptBackend(Backend):
         lbx, ubx = self._bounds(z0.copy(), zbar.copy(), ubar)
         lbg = np.concatenate([self._lbg_fixed, lo_c.ravel()])
         ubg = np.concatenate([self._ubg_fixed, np.full(lo_c.size, INF)])
+        xl, xu = x_row_bounds(pr, z0, ref)  # s_i X_i >= lower_i as bounds on X_i
+        rx = self._g_blocks["arm_x"]
+        lbg[rx], ubg[rx] = np.tile(xl, lay.horizon), np.tile(xu, lay.horizon)
         x0 = lay.join(zbar, ubar)
         timing["linearise"] += time.perf_counter() - t
         t = time.perf_counter()
@@ -255,6 +225,13 @@ class IpoptBackend(Backend):
         self.reset()
         return Subsolution("failed" if status != "infeasible" else status, None, iters, viol,
                            f"IPOPT: {raw}")
+
+
+def x_row_bounds(pr: MpcProblem, z0: FloatArray, ref: Reference) -> tuple[FloatArray, FloatArray]:
+    """Bounds (lower, upper) on every X_i (N,) from the problem's s_i X_i >= lower_i: X_i >=
+    lower_i for an arm in front of its platform, X_i <= -lower_i for one behind it."""
+    sign, lower = pr.x_bounds(z0, ref)
+    return np.where(sign > 0, lower, -INF), np.where(sign > 0, INF, -lower)
 
 
 def nlp_bounds(pr: MpcProblem, z0: FloatArray, zbar: FloatArray,

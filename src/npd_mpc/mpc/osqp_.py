@@ -26,7 +26,7 @@ import scipy.sparse as sp
 
 from ..errors import SolverError
 from ..team import FloatArray
-from .backend import Backend, Subsolution
+from .backend import Backend, Subsolution, stage_index
 from .clearance import ClearanceModel
 from .problem import ClearanceRows, MpcProblem, QpData, Reference
 from .settings import MpcSettings
@@ -98,6 +98,9 @@ class OsqpBackend(Backend):
         self.accept_residual = 10.0 * s.osqp_eps
         #: solves that stopped at the iteration or time budget (accepted or not)
         self.budget_stops = 0
+        #: ADMM iterations the next solve may take (the guided MPC lowers it for the candidates
+        #: it only compares: ``alternative_max_iter``; such a solve is not retried)
+        self.iteration_cap = int(s.osqp_max_iter)
 
     def reset(self) -> None:
         """Drop the OSQP workspace and warm-start data."""
@@ -105,9 +108,10 @@ class OsqpBackend(Backend):
         self._pattern = None
         self._x = self._y = None
 
-    def shift_duals(self, m: int) -> None:
-        """Shift the stored dual variables by ``m`` stages (after the plan was shifted)."""
-        if self._y is None or m <= 0:
+    def shift_duals(self, m: int | np.ndarray) -> None:
+        """Shift the stored dual variables by ``m`` stages, or by the stage map ``m`` (H,)
+        (after the plan was shifted; see :func:`~npd_mpc.mpc.backend.stage_index`)."""
+        if self._y is None or (np.ndim(m) == 0 and int(m) <= 0):
             return
         pr = self.problem
         lay = pr.layout
@@ -126,9 +130,7 @@ class OsqpBackend(Backend):
         ]
         for start, stages, per in segs:
             seg = y[start : start + stages * per].reshape(stages, per)
-            mm = min(m, stages)
-            seg[: stages - mm] = seg[mm:].copy()
-            seg[stages - mm :] = seg[stages - 1]
+            seg[:] = seg[stage_index(m, stages, h)]
 
     # ------------------------------------------------------------------ the QP
     def _load(self, qp: QpData) -> None:
@@ -156,12 +158,14 @@ class OsqpBackend(Backend):
         solver = self._solver
         assert solver is not None
         n_rows = qp.A.shape[0]
+        if int(solver.settings.max_iter) != self.iteration_cap:
+            solver.update_settings(max_iter=self.iteration_cap)
         solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(n_rows))
         res = solver.solve(raise_error=False)
         iters = int(res.info.iter)
         left = self.time_limit - (time.perf_counter() - t_start)
         if (_STATUS.get(str(res.info.status)) != "solved" and self._y is not None
-                and left > 0.25 * self.time_limit):
+                and left > 0.25 * self.time_limit and self.iteration_cap >= self.options["max_iter"]):
             # stale duals or an adapted rho can stall ADMM: retry once from the primal guess
             # alone with the initial rho, within what is left of the budget
             solver.update_settings(rho=self.problem.settings.osqp_rho, time_limit=left)
