@@ -246,3 +246,23 @@ def test_sqp_rti_refuses_input_rate_weights() -> None:
                                                                "w_rate": 0.01}))
     with pytest.raises(ConfigurationError, match="w_rate = 0"):
         StructuredNlpBackend(pr2, cm)
+
+
+def test_a_failed_refactorisation_is_reported_not_solved_stale() -> None:
+    """OSQP's update prints "KKT matrix is not quasidefinite" and carries on with its old
+    factorisation; the backend reads the exit flag, sets OSQP up afresh, and a problem that is
+    not convex then fails the solve instead of returning the stale QP's solution."""
+    rng = np.random.default_rng(5)
+    pattern = np.eye(6, dtype=bool)
+    pattern[0, 1] = pattern[1, 0] = True
+    good = _equality_qp(rng, 6, 2, pattern)
+    pr, cm, _ = _problem()
+    be = OsqpBackend(pr, cm)
+    status, w, *_ = be.solve_qp(good, np.zeros(6))
+    assert status == "solved" and np.allclose(w, _kkt(good, 6), atol=1e-2)
+    bad_p = good.P.copy()
+    bad_p.data[-1] = -1e6  # an indefinite Hessian in the same pattern
+    bad = QpData(bad_p, good.q, good.A, good.l, good.u, good.row_blocks)
+    assert be._update(bad.q, bad.l, bad.u, bad.P.data, bad.A.data) is False
+    with pytest.raises(Exception, match="(?i)convex"):
+        be.solve_qp(bad, np.zeros(6))

@@ -142,13 +142,29 @@ class OsqpBackend(Backend):
         if self._solver is not None and self._pattern is not None and all(
             x.shape == y.shape and np.array_equal(x, y) for x, y in zip(pattern, self._pattern)
         ):
-            self._solver.update(q=qp.q, l=qp.l, u=qp.u, Px=p.data, Ax=a.data)
-            return
+            if self._update(qp.q, qp.l, qp.u, p.data, a.data):
+                return
+            self._y = None  # the update's refactorisation failed: set OSQP up afresh
         if self._solver is not None:  # a new pattern: start over (warm start kept)
             self._y = None
         self._solver = osqp.OSQP()
         self._solver.setup(p, qp.q, a, qp.l, qp.u, **self.options)
         self._pattern = tuple(np.array(x, copy=True) for x in pattern)
+
+    def _update(self, q: FloatArray, lo: FloatArray, hi: FloatArray, px: FloatArray,
+                ax: FloatArray) -> bool:
+        """Update OSQP's data in place; False when its KKT refactorisation failed (OSQP's own
+        ``update`` only prints that and carries on with a stale factorisation, so the exit flag
+        is read from the extension object, where this version of the wrapper has it)."""
+        solver = self._solver
+        assert solver is not None
+        ext = getattr(solver, "_solver", None)
+        if ext is None or not hasattr(ext, "update_data_mat"):
+            solver.update(q=q, l=lo, u=hi, Px=px, Ax=ax)
+            return True
+        solver.update(q=q, l=lo, u=hi)
+        flag = ext.update_data_mat(P_x=px, P_i=None, A_x=ax, A_i=None)
+        return not flag
 
     def solve_qp(self, qp: QpData, x0: FloatArray) -> tuple[str, FloatArray | None, int, float, str]:
         """Solve ``qp`` from the primal guess ``x0`` (and the stored duals) within the budget:
