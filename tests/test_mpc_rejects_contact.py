@@ -1,0 +1,65 @@
+"""The MPC never applies a plan that predicts contact (README "MPC", ``mpc/controller.py``
+docstring): a solve whose clearance slack exceeds ``max_violation`` counts as failed; the
+controller replays the shifted previous plan for at most ``max_fallback_steps`` control steps,
+then commands a safe stop (all inputs zero), and records all of it.
+
+Written against the documented per-step records only (``mode`` in plan / shifted_plan /
+safe_stop / hold, ``status``, ``slack``; the simulator's ``info`` rows and applied inputs;
+``fallbacks`` and ``failures`` counters), so that it holds for any controller that keeps them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from npd_mpc.mpc.controller import build_mpc_controller
+from npd_mpc.scenario import load_scenario, scenario_from_dict
+from npd_mpc.simulate import simulate
+
+
+def _overtaking_wall():
+    """bench-standard's team commanded at 1 m/s along +x towards a tall wall (2 m high, 30 m wide)
+    that comes at it with 3 m/s: faster than the MPC's speed bound u_max = 2 m/s, so from some
+    instant on every plan, the best one included, predicts contact (slack of 0.1 .. 0.9 m)."""
+    data = load_scenario("bench-standard").model_dump(mode="json", exclude_none=True)
+    data["obstacles"] = [{"shape": "box", "center": [8.5, 0.0], "size": [0.4, 30.0],
+                          "height": 2.0, "velocity": [-3.0, 0.0]}]
+    data["duration"] = 3.2
+    data["strategy"]["max_fallback_steps"] = 2
+    return scenario_from_dict(data, "overtaking-wall")
+
+
+def test_a_plan_that_predicts_contact_is_never_applied() -> None:
+    sc = _overtaking_wall()
+    s = sc.strategy
+    team = sc.build_team()
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = simulate(team, sc.q0_array(), ctrl, sc.duration, dt=sc.dt,
+                   control_period=sc.control_period, world=sc.build_world(team))
+    assert res.completed, res.reason
+    rows = res.info  # one per control step, aligned with res.control_steps
+    assert len(rows) == len(res.control_steps)
+    modes = [r["mode"] for r in rows]
+    rejected = [k for k, r in enumerate(rows)
+                if r.get("slack") is not None and r["slack"] > s.max_violation]
+    # the scenario discriminates: plans first, then solves whose best plan predicts contact
+    assert modes[0] == "plan" and len(rejected) >= 3
+    for k, r in enumerate(rows):
+        u = res.u[res.control_steps[k]]
+        if r["mode"] == "plan":  # every applied plan kept its clearance slack within bounds
+            assert r["slack"] is not None and r["slack"] <= s.max_violation, (k, r)
+        elif r["mode"] == "safe_stop":
+            assert np.all(u == 0.0), (k, u)
+        else:
+            assert r["mode"] in ("shifted_plan", "hold"), (k, r["mode"])
+    for k in rejected:
+        assert modes[k] in ("shifted_plan", "safe_stop"), (k, rows[k])
+    # the first rejection falls back to the previous plan, and after max_fallback_steps
+    # consecutive rejections the controller stops safely
+    first = rejected[0]
+    assert modes[first] == "shifted_plan"
+    run = rejected[: s.max_fallback_steps + 1]
+    assert run == list(range(first, first + s.max_fallback_steps + 1))
+    assert modes[run[-1]] == "safe_stop"
+    assert ctrl.fallbacks["shifted_plan"] >= 1 and ctrl.fallbacks["safe_stop"] >= 1
+    assert sum(ctrl.failures.values()) >= len(rejected)
