@@ -9,6 +9,7 @@ from hypothesis import strategies as st
 
 from npd_mpc import SingularityError, Team, decompose, grasp_shape_control, shape_mode_closed_form
 from tests.conftest import random_configuration
+from tests.kinematics_reference import Reference
 
 EXACT = 1e-9  # exact kinematics (closed forms evaluated in floating point)
 FD = 1e-6  # central differences, step 1e-6
@@ -129,27 +130,57 @@ def test_singular_arm_raises_a_dedicated_error() -> None:
 
 
 def test_qdot_is_the_velocity_law() -> None:
-    team = Team([(1.0, 0.8), (0.9, 0.7), (1.1, 0.6), (0.8, 0.8)])
+    """d.qdot(u, lam) against the velocity law written out independently: the DESIGN.md §2 closed
+    forms of the locked modes (tests/kinematics_reference.py) times u, plus a shape part that lies
+    in D ∩ row(dh/dq) (computed from its definition by a null space), has the length |lam| of an
+    orthonormal basis combination and changes the grasp at the rate dh/dq of it."""
+    links = np.array([(1.0, 0.8), (0.9, 0.7), (1.1, 0.6), (0.8, 0.8)])
+    team, ref = Team(links), Reference(links)
     rng = np.random.default_rng(5)
-    q = random_configuration(rng, team.link_lengths)
-    d = decompose(team, q)
-    u = rng.normal(size=team.n_u)
-    lam = rng.normal(size=2)
-    expected = u[0] * d.xi_x + u[1] * d.xi_y + u[2:6] @ d.xi_r + u[6:10] @ d.xi_t + d.xi_h @ lam
-    assert np.allclose(d.qdot(u, lam), expected, atol=EXACT)
-    assert np.allclose(team.num.qdot_locked(q, u), d.qdot(u), atol=EXACT)
+    for _ in range(10):
+        q = random_configuration(rng, links)
+        d = decompose(team, q)
+        u = rng.normal(size=team.n_u)
+        lam = rng.normal(size=2)
+        locked = ref.locked(q) @ u
+        scale = max(1.0, np.abs(locked).max())
+        assert np.abs(d.qdot(u) - locked).max() <= EXACT * scale
+        assert np.abs(team.num.qdot_locked(q, u) - locked).max() <= EXACT * scale
+        shape = d.qdot(u, lam) - d.qdot(u)
+        S = ref.shape_space(q)  # (5N, N-2) at these generic headings
+        assert S.shape[1] == 2
+        assert np.allclose(S @ (S.T @ shape), shape, atol=EXACT)  # in the shape distribution
+        assert np.linalg.norm(shape) == pytest.approx(np.linalg.norm(lam), rel=1e-9)
+        # it changes the grasp: h(q + tau v) - h(q - tau v) over 2 tau is dh/dq v != 0
+        tau = 1e-6
+        dh = (ref.h(q + tau * shape) - ref.h(q - tau * shape)) / (2 * tau)
+        assert np.linalg.norm(dh) > 0.1 * np.linalg.norm(lam)
 
 
-def test_grasp_shape_control_decreases_the_grasp_potential() -> None:
-    team = Team([(1.0, 0.8)] * 3)
+def test_grasp_shape_control_is_steepest_descent_of_the_grasp_potential() -> None:
+    """lambda_h = -k grad_lambda varphi(h(q + xi_h lambda)) at lambda = 0, varphi = 1/2 |h - h_d|^2,
+    with the gradient taken by central differences of the grasp map itself (not dh/dq): the
+    control is the gradient descent of the potential within the shape modes, so varphi decreases
+    at the rate -k |grad|^2 (also checked by differences along the resulting velocity).
+    Differences with step 1e-6 on a potential of size ~1e-2: accurate to ~1e-9."""
+    team = Team([(1.0, 0.8)] * 4)
     rng = np.random.default_rng(6)
-    q = random_configuration(rng, team.link_lengths)
-    d = decompose(team, q)
-    h = team.grasp_map(q)
-    h_d = h + rng.normal(scale=0.1, size=h.shape)
-    lam = grasp_shape_control(d, h, h_d, gain=2.0)
-    dvarphi = (h - h_d) @ (team.grasp_jacobian(q) @ (d.xi_h @ lam))
-    assert dvarphi < 0.0
-    assert dvarphi == pytest.approx(
-        -2.0 * np.sum(((team.grasp_jacobian(q) @ d.xi_h).T @ (h - h_d)) ** 2)
-    )
+    k = 2.0
+    for _ in range(5):
+        q = random_configuration(rng, team.link_lengths)
+        d = decompose(team, q)
+        h = team.grasp_map(q)
+        h_d = h + rng.normal(scale=0.1, size=h.shape)
+
+        def varphi(qq: np.ndarray) -> float:
+            return 0.5 * float(np.sum((team.grasp_map(qq) - h_d) ** 2))
+
+        eps = 1e-6
+        grad = np.array([(varphi(q + eps * c) - varphi(q - eps * c)) / (2 * eps)
+                         for c in d.xi_h.T])
+        lam = grasp_shape_control(d, h, h_d, gain=k)
+        assert np.allclose(lam, -k * grad, atol=1e-8)
+        v = d.xi_h @ lam
+        rate = (varphi(q + eps * v) - varphi(q - eps * v)) / (2 * eps)
+        assert rate == pytest.approx(-k * float(grad @ grad), rel=1e-6)
+        assert rate < 0.0

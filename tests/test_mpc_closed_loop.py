@@ -43,10 +43,11 @@ def test_thesis_scenarios_are_avoided(name: str, kind: str) -> None:
     if name == "thesis-reconfiguration":
         # a low obstacle under the arms: the platforms move aside with their internal modes
         assert share["rotation"] + share["translation"] > share["lateral"]
-    # the object ends near its commanded path end (it was not stopped)
+    # the object ends near its commanded path end (it was not stopped): measured shortfall
+    # <= 1.7e-3 of the commanded travel on all six runs; asserted at 10x (2 %)
     path = out.result.object_path()
     v = sc.command_velocity()
-    assert float((path[-1] - path[0]) @ v / np.hypot(*v)) > 0.9 * sc.duration * np.hypot(*v)
+    assert float((path[-1] - path[0]) @ v / np.hypot(*v)) > 0.98 * sc.duration * np.hypot(*v)
 
 
 def test_bench_standard_within_targets() -> None:
@@ -60,8 +61,9 @@ def test_bench_standard_within_targets() -> None:
         assert res.status == "completed"
         assert len(res.control_steps) == 60
         assert res.clearance.min() >= -CLEARANCE_TOL
-        assert res.grasp_error.max() <= 1e-6
-        assert res.object_path()[-1, 0] - res.object_path()[0, 0] > 5.5  # kept moving
+        assert res.grasp_error.max() <= 4e-11  # measured 3.7e-12 (osqp) / 2.8e-12 m: 10x
+        # kept moving: measured 5.994 m of the commanded 6.0; asserted at 10x the shortfall
+        assert res.object_path()[-1, 0] - res.object_path()[0, 0] > 5.94
 
 
 def test_wall_ends_in_a_recorded_safe_stop() -> None:
@@ -178,7 +180,7 @@ def test_plan_cli_writes_and_checks(tmp_path) -> None:
     summary = json.loads((out / "plan.json").read_text())
     assert summary["ok"] and summary["stages"] == 60
     assert summary["replay_min_clearance"] >= -CLEARANCE_TOL
-    assert summary["replay_max_grasp_error"] <= 1e-6
+    assert summary["replay_max_grasp_error"] <= 1e-11  # measured 9.4e-13 m: 10x
     assert summary["max_path_gap"] < 1e-4  # the replay follows the plan
     header = (out / "plan.csv").read_text().splitlines()[0].split(",")
     assert header[:3] == ["t", "pc_x", "pc_y"] and header[-1] == "ut3"

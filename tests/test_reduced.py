@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 import pytest
 
 from npd_mpc import ConfigurationError, FunctionController, ReducedModel, Team, simulate
 from tests.conftest import random_configuration
+from tests.kinematics_reference import Reference
 
 EXACT = 1e-12
 
@@ -24,7 +24,9 @@ def _inputs(n: int, seed: int):
 
 @pytest.mark.parametrize("n", [3, 4])
 def test_reduced_and_full_model_agree_over_ten_seconds(n: int) -> None:
-    """Same piecewise-constant inputs, RK4 at 5 ms in both coordinates: agree to 1e-8."""
+    """Same piecewise-constant inputs, RK4 at 5 ms in both coordinates (different coordinates, so
+    different O(dt^4) truncation errors): measured 8.8e-13 (N = 3) and 3.6e-12 (N = 4) over the
+    10 s; asserted at 10x the larger, 4e-11."""
     rng = np.random.default_rng(n)
     team = Team(rng.uniform(0.7, 1.2, (n, 2)))
     q0 = np.empty((n, 5))
@@ -41,7 +43,7 @@ def test_reduced_and_full_model_agree_over_ten_seconds(n: int) -> None:
         z = model.step(z, u_of_t(full.t[k]), dt)
         worst = max(worst, np.abs(model.q_from_z(z) - full.q[k + 1]).max())
     assert full.t[-1] == pytest.approx(10.0)
-    assert worst < 1e-8
+    assert worst < 4e-11
 
 
 def test_z_and_q_maps_round_trip() -> None:
@@ -57,7 +59,9 @@ def test_z_and_q_maps_round_trip() -> None:
     assert np.allclose(team.ee_positions(model.q_from_z(z)), z[:2] + model.offsets, atol=1e-12)
 
 
-def test_dq_dz_and_dynamics_agree_with_finite_differences_and_casadi() -> None:
+def test_dq_dz_agrees_with_finite_differences() -> None:
+    """dq/dz (CasADi's Jacobian) against central differences of q(z), step 1e-6: measured
+    2.6e-10 (truncation + round-off of the differences); asserted at 1e-8."""
     rng = np.random.default_rng(2)
     team = Team(rng.uniform(0.4, 1.4, (3, 2)))
     q = random_configuration(rng, team.link_lengths)
@@ -69,14 +73,39 @@ def test_dq_dz_and_dynamics_agree_with_finite_differences_and_casadi() -> None:
             for e in np.eye(model.n_z)
         ]
     )
-    assert np.allclose(model.dq_dz(z), fd, atol=1e-6)
-    u = rng.normal(size=model.n_u)
-    zs, us = ca.SX.sym("z", model.n_z), ca.SX.sym("u", model.n_u)
-    f_sym = ca.Function("f", [zs, us], [model.dynamics_expr(zs, us)])
-    assert np.allclose(np.asarray(f_sym(z, u)).ravel(), model.f(z, u), atol=EXACT)
-    # the platform moves along its heading: the reduced model respects the no-slip constraint
-    qdot = model.dq_dz(z) @ model.f(z, u)
-    assert np.allclose(team.pfaffian(model.q_from_z(z)) @ qdot, 0.0, atol=1e-9)
+    assert np.allclose(model.dq_dz(z), fd, atol=1e-8)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_reduced_dynamics_is_the_full_velocity_law_in_reduced_coordinates(n: int) -> None:
+    """The reduced flow is the full model's: at q = q(z), the full velocity law (thesis 3.6,
+    DESIGN.md §2 closed forms written out in tests/kinematics_reference.py, not the package's)
+    gives q_dot; then
+    - z_dot = f(z, u) has p_c_dot = (u_x, u_y) and the (phi, alpha, beta) rows of q_dot;
+    - q(z) moved along f reproduces q_dot (central differences of q_from_z, step 1e-6);
+    - that q_dot keeps the wheels from slipping and the grasp fixed: A(q) q_dot = 0 and
+      dh/dq q_dot = 0 (from the reference's own A and dh/dq).
+    Tolerances: 1e-9 for closed forms evaluated two ways, 1e-7 for the differences."""
+    rng = np.random.default_rng(20 + n)
+    links = rng.uniform(0.4, 1.4, (n, 2))
+    team, ref = Team(links), Reference(links)
+    for _ in range(5):
+        q = random_configuration(rng, links, min_abs_x=0.3)
+        model, z = ReducedModel.from_q(team, q)
+        u = rng.normal(size=model.n_u)
+        qdot = ref.qdot(q, u)
+        zdot = model.f(z, u)
+        assert np.allclose(zdot[:2], u[:2], atol=1e-12)
+        angles = qdot.reshape(n, 5)[:, 2:].reshape(-1)
+        assert np.allclose(zdot[2:], angles, atol=1e-9)
+        eps = 1e-6
+        moved = (model.q_from_z(z + eps * zdot) - model.q_from_z(z - eps * zdot)) / (2 * eps)
+        assert np.allclose(moved, qdot, atol=1e-7)
+        A = np.zeros((n, 5 * n))
+        for i in range(n):
+            A[i, 5 * i : 5 * i + 2] = np.sin(q[5 * i + 2]), -np.cos(q[5 * i + 2])
+        assert np.abs(A @ qdot).max() <= 1e-9 * max(1.0, np.abs(qdot).max())
+        assert np.abs(ref.grasp_jacobian(q) @ qdot).max() <= 1e-9 * max(1.0, np.abs(qdot).max())
 
 
 def test_bad_reduced_inputs_raise() -> None:

@@ -82,7 +82,10 @@ def test_singularity_stops_the_run_with_a_recorded_reason() -> None:
     assert res.status == "singularity"
     assert "robot 0" in res.reason
     assert res.final_time < 10.0
-    assert np.abs(res.X[-1, 0]) < 1e-3 + 1e-2  # stopped at the step that crossed the tolerance
+    # stopped at the first plant step below the stop tolerance x_tol = 1e-3 m (measured
+    # X = 3.2e-3 m, then 4.6e-4 m): the last recorded step is below it, the one before is not
+    assert np.abs(res.X[-1, 0]) < 1e-3
+    assert np.abs(res.X[-2, 0]) >= 1e-3
 
 
 class _Raising(Controller):
