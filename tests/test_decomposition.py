@@ -172,7 +172,7 @@ def test_grasp_shape_control_is_steepest_descent_of_the_grasp_potential() -> Non
         h = team.grasp_map(q)
         h_d = h + rng.normal(scale=0.1, size=h.shape)
 
-        def varphi(qq: np.ndarray) -> float:
+        def varphi(qq: np.ndarray, h_d: np.ndarray = h_d) -> float:
             return 0.5 * float(np.sum((team.grasp_map(qq) - h_d) ** 2))
 
         eps = 1e-6
