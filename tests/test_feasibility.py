@@ -106,7 +106,8 @@ def test_bounds_are_upper_bounds_on_random_arms_gains_and_targets() -> None:
     assert np.all(phi1 <= pb * (1 + 1e-6) + 1e-9), np.max(phi1 - pb)
     assert np.all(t2 <= t2b * (1 + 1e-6) + 1e-9), np.max(t2 - t2b)
     # not vacuous: the bounds are finite and the simulated times substantial
-    assert np.all(np.isfinite(t1b)) and np.median(t1) > 0.5 and np.median(t2) > 0.5
+    assert np.all(np.isfinite(t1b)) and np.all(np.isfinite(t2b))
+    assert np.median(t1) > 0.5 and np.median(t2) > 0.5
 
 
 def test_bounds_match_the_closed_forms_of_design_section_5() -> None:
