@@ -8,6 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from npd_mpc import SingularityError, Team, decompose, grasp_shape_control, shape_mode_closed_form
+from npd_mpc.decomposition import mode_velocity
 from tests.conftest import random_configuration
 from tests.kinematics_reference import Reference
 
@@ -129,28 +130,32 @@ def test_singular_arm_raises_a_dedicated_error() -> None:
     assert abs(info.value.X) < 1e-12
 
 
-def test_qdot_is_the_velocity_law() -> None:
+@pytest.mark.parametrize("n", [3, 4])
+def test_qdot_is_the_velocity_law(n: int) -> None:
     """d.qdot(u, lam) against the velocity law written out independently: the DESIGN.md §2 closed
     forms of the locked modes (tests/kinematics_reference.py) times u, plus a shape part that lies
     in D ∩ row(dh/dq) (computed from its definition by a null space), has the length |lam| of an
     orthonormal basis combination and changes the grasp at the rate dh/dq of it."""
-    links = np.array([(1.0, 0.8), (0.9, 0.7), (1.1, 0.6), (0.8, 0.8)])
-    team, ref = Team(links), Reference(links)
     rng = np.random.default_rng(5)
-    for _ in range(10):
+    links = np.array([(1.0, 0.8), (0.9, 0.7), (1.1, 0.6), (0.8, 0.8)])[:n]
+    team, ref = Team(links), Reference(links)
+    for _ in range(6):
         q = random_configuration(rng, links)
         d = decompose(team, q)
         u = rng.normal(size=team.n_u)
-        lam = rng.normal(size=2)
+        lam = rng.normal(size=n - 2)
         locked = ref.locked(q) @ u
         scale = max(1.0, np.abs(locked).max())
         assert np.abs(d.qdot(u) - locked).max() <= EXACT * scale
+        assert np.abs(mode_velocity(team, q, u) - locked).max() <= EXACT * scale
         assert np.abs(team.num.qdot_locked(q, u) - locked).max() <= EXACT * scale
         shape = d.qdot(u, lam) - d.qdot(u)
+        assert np.allclose(mode_velocity(team, q, u, lam) - locked, shape, atol=EXACT * scale)
         S = ref.shape_space(q)  # (5N, N-2) at these generic headings
-        assert S.shape[1] == 2
+        assert S.shape[1] == n - 2
         assert np.allclose(S @ (S.T @ shape), shape, atol=EXACT)  # in the shape distribution
         assert np.linalg.norm(shape) == pytest.approx(np.linalg.norm(lam), rel=1e-9)
+        assert np.allclose(d.xi_h.T @ shape, lam, atol=EXACT)  # lam are its coordinates
         # it changes the grasp: h(q + tau v) - h(q - tau v) over 2 tau is dh/dq v != 0
         tau = 1e-6
         dh = (ref.h(q + tau * shape) - ref.h(q - tau * shape)) / (2 * tau)
