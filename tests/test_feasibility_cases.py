@@ -85,6 +85,9 @@ def test_a_robot_already_at_its_target_has_no_stage_one() -> None:
     at_tol = _bounds(Y_d=Y0, phi_err0=1e-2)
     assert at_tol.T1_bar == 0.0 and at_tol.T2_bar == 0.0 and at_tol.phi_bar1 == 1e-2
     assert at_tol.eta == pytest.approx(1.0 / X0, rel=1e-12)
+    a_short = math.acos(0.8 / R) - DELTA  # the same arm turned to X = 0.8 m (< 1 m)
+    short = _bounds(alpha0=a_short, Y_d=R * math.sin(a_short + DELTA), phi_err0=5e-3)
+    assert short.T2_bar == 0.0 and short.eta == pytest.approx(1.0 / 0.8, rel=1e-12)
     turned = _bounds(Y_d=Y0, phi_err0=-0.3)
     eta = math.sin(0.3) / (0.3 * X0)
     assert turned.T1_bar == 0.0 and turned.phi_bar1 == pytest.approx(0.3, abs=1e-15)

@@ -33,6 +33,24 @@ def test_qdot_names_the_expected_input_length() -> None:
         decompose(team, q).qdot(np.zeros(5))
 
 
+def test_qdot_takes_lambda_h_in_any_shape() -> None:
+    """lambda_h is flattened: a column (N-2, 1) gives the same q_dot as a vector (N-2,)."""
+    team, q = _team_q(4, seed=3)
+    d = decompose(team, q)
+    u, lam = np.linspace(-1, 1, team.n_u), np.array([0.3, -0.2])
+    assert d.qdot(u, lam.reshape(-1, 1)).shape == (20,)
+    assert np.array_equal(d.qdot(u, lam.reshape(-1, 1)), d.qdot(u, lam))
+
+
+@pytest.mark.xfail(strict=True, reason="reduced.py:50 freezes the caller's array (np.asarray does "
+                   "not copy a float64 array; setflags then acts on it): report of issue 13")
+def test_the_offsets_given_stay_the_callers() -> None:
+    team, _ = _team_q(3)
+    offsets = np.zeros((3, 2))
+    ReducedModel(team, offsets)
+    offsets[0, 0] = 1.0  # raises ValueError: assignment destination is read-only
+
+
 def test_decompose_uses_the_given_singular_tolerance() -> None:
     """A robot with |X| = 0.2 .. 0.3 m passes the default tolerance (1e-6 m) but not 0.5 m."""
     team, q = _team_q(3, seed=1)
