@@ -205,7 +205,8 @@ CLOSED_LOOP_CASES = {
 def test_measured_reconfiguration_times_stay_below_the_bounds(case: str) -> None:
     """Full-model plant, reconfiguration controller at its control period: for every moving
     robot T1 <= T1bar and T2 <= T2bar (thesis 4.1.3). No tolerance is needed beyond one plant step
-    (the measurement's resolution): the bounds are conservative by 5-45 % on these cases."""
+    (the measurement's resolution). Measured on these 15 moving robots: T1 / T1bar = 0.41 .. 0.96,
+    T2 / T2bar = 0.02 .. 0.88 (a gain off by a factor 2 breaks T1 <= T1bar on every case)."""
     sc = Scenario.model_validate(CLOSED_LOOP_CASES[case]())
     out = run_scenario(sc, figures=False)
     m, res = out.metrics, out.result
@@ -277,7 +278,7 @@ def test_t1_matches_the_analytic_law_where_it_is_exact() -> None:
     cylinder 3 cm into the margin of its platform's path: it must shift by ~3 cm. Sampled at
     h = 1 ms (dt = control period), the hold makes the decay faster by gamma X h / 2 = 1.6e-3
     relative and the measurement resolution is h / T1 = 0.9e-3: together with the X variation the
-    relative gap to the law is below 2.6e-3 (measured: 1.6e-3), asserted at 3e-3.
+    relative gap to the law is below 2.6e-3 (measured: -7.5e-4), asserted at 3e-3.
     """
     data = _thesis_data()
     team = Team([(1.0, 0.8)] * 3)
