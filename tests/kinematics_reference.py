@@ -1,9 +1,11 @@
-"""An independent numpy restatement of DESIGN.md §1-§2 for the tests: the kinematics, the grasp map,
-the locked modes, the shape distribution (from its definition D ∩ row(dh/dq), by a null space) and
-an RK4 step of the velocity law (thesis 3.6). Nothing here calls npd_mpc's kinematics, so tests
-can compare the package against it."""
+"""An independent numpy restatement of DESIGN.md for the tests: the kinematics, the grasp map, the
+locked modes, the shape distribution (from its definition D ∩ row(dh/dq), by a null space), an RK4
+step of the velocity law (thesis 3.6) (§1-§2), and the reconfiguration bounds (§4.3, §5). Nothing
+here calls npd_mpc, so tests can compare the package against it."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from scipy.linalg import null_space, orth
@@ -113,3 +115,30 @@ class Reference:
         k3 = self.qdot(q + 0.5 * dt * k2, u, gain, h_d)
         k4 = self.qdot(q + dt * k3, u, gain, h_d)
         return q + dt / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+
+
+# DESIGN.md §4.3 / §5
+
+
+def arm_circle(l1: float, l2: float, beta: float) -> tuple[float, float]:
+    """Radius R and phase delta of the arm circle: X = R cos(alpha + delta), Y = R sin(...)."""
+    R = math.sqrt(l1 * l1 + l2 * l2 + 2 * l1 * l2 * math.cos(beta))
+    return R, math.atan2(l2 * math.sin(beta), l1 + l2 * math.cos(beta))
+
+
+def design_bounds(l1: float, l2: float, alpha0: float, beta: float, Y_d: float, gamma: float,
+                   eps1: float, eps2: float, speed: float = 1.0) -> tuple[float, float]:
+    """T1bar, T2bar of DESIGN.md §5 for a platform aligned with the travel direction."""
+    R, dl = arm_circle(l1, l2, beta)
+    X0, Y0 = R * math.cos(alpha0 + dl), R * math.sin(alpha0 + dl)
+    X_d = math.sqrt(R * R - Y_d * Y_d)
+    mu = min(X0, X_d)
+    if abs(Y0 - Y_d) <= eps1:
+        return 0.0, 0.0
+    t1 = math.log(abs(Y0 - Y_d) / eps1) / (gamma * mu)
+    alpha1 = math.asin((Y_d + eps1 * math.copysign(1.0, Y0 - Y_d)) / R) - dl
+    phib = abs(alpha0 - alpha1)
+    X2 = R * math.cos(alpha1 + dl)
+    eta = math.sin(phib) / (phib * X2)
+    t2 = math.log(phib / eps2) / (eta * speed) if phib > eps2 else 0.0
+    return t1, t2

@@ -17,11 +17,11 @@ import pytest
 from npd_mpc.errors import InfeasibleError
 from npd_mpc.feasibility import feasibility_test, format_report, reconfiguration_bounds
 from npd_mpc.scenario import Scenario, load_scenario
-from tests.test_thesis_claims import _arm, _design_bounds
+from tests.kinematics_reference import arm_circle, design_bounds
 
 # the thesis arm: l1 = 1, l2 = 0.8, beta = -1, alpha0 = 0.6 -> X0 = 1.5622, Y0 = 0.2531 m
 L1, L2, A0, B = 1.0, 0.8, 0.6, -1.0
-R, DELTA = _arm(L1, L2, B)
+R, DELTA = arm_circle(L1, L2, B)
 X0, Y0 = R * math.cos(A0 + DELTA), R * math.sin(A0 + DELTA)
 TC_ROBOT0 = 8.0 + 1.5622 - math.sqrt(0.55**2 - 0.0031**2)  # thesis scenario [s], by hand
 
@@ -51,7 +51,7 @@ def test_bounds_report_mu_eta_and_index() -> None:
     assert r.mu == pytest.approx(min(X0, X_d), rel=1e-12)
     assert r.eta == pytest.approx(math.sin(phib) / (phib * X2), rel=1e-12)
     assert (r.T1_bar, r.T2_bar) == pytest.approx(
-        _design_bounds(L1, L2, A0, B, -0.35, 2.0, 1e-3, 1e-2), rel=1e-12)
+        design_bounds(L1, L2, A0, B, -0.35, 2.0, 1e-3, 1e-2), rel=1e-12)
 
 
 @pytest.mark.parametrize("turns", [-2, -1, 1, 2])
@@ -62,7 +62,7 @@ def test_bounds_do_not_depend_on_how_often_the_shoulder_has_turned(turns: int) -
     for _ in range(60):
         l1, l2 = rng.uniform(0.4, 1.5, 2)
         beta = rng.choice([-1, 1]) * rng.uniform(0.2, 2.6)
-        R_, d_ = _arm(l1, l2, beta)
+        R_, d_ = arm_circle(l1, l2, beta)
         if R_ < 0.5:
             continue
         ymax = math.sqrt(R_**2 - 0.3**2)
@@ -173,7 +173,7 @@ def test_the_scenarios_parameters_reach_the_planner_and_the_bounds() -> None:
     r = rep.robots[0]
     assert -0.405 < r.Y_d <= -0.40
     assert (r.T1_bar, r.T2_bar) == pytest.approx(
-        _design_bounds(L1, L2, A0, B, r.Y_d, 3.0, 4e-3, 3e-2), rel=1e-12)
+        design_bounds(L1, L2, A0, B, r.Y_d, 3.0, 4e-3, 3e-2), rel=1e-12)
     data = _thesis()
     data["strategy"]["mu"] = 1.56
     tight = feasibility_test(Scenario.model_validate(data))
@@ -190,7 +190,7 @@ def test_params_may_carry_other_strategy_fields() -> None:
     rep = feasibility_test(team, sc.q0_array(), sc.build_world(team), [1.0, 0.0], params,
                            duration=14.0)
     r = rep.robots[0]
-    assert r.T1_bar == pytest.approx(_design_bounds(L1, L2, A0, B, r.Y_d, 4.0, 1e-3, 1e-2)[0],
+    assert r.T1_bar == pytest.approx(design_bounds(L1, L2, A0, B, r.Y_d, 4.0, 1e-3, 1e-2)[0],
                                       rel=1e-12)
 
 

@@ -23,33 +23,7 @@ from npd_mpc.scenario import Scenario, load_scenario
 from npd_mpc.simulate import simulate
 from npd_mpc.strategies import build_controller
 from npd_mpc.team import Team
-
-# ----------------------------------------------------------------------------------------------
-# DESIGN.md §4.3 / §5 written out (not imported from the package)
-
-
-def _arm(l1: float, l2: float, beta: float) -> tuple[float, float]:
-    """Radius R and phase delta of the arm circle: X = R cos(alpha + delta), Y = R sin(...)."""
-    R = math.sqrt(l1 * l1 + l2 * l2 + 2 * l1 * l2 * math.cos(beta))
-    return R, math.atan2(l2 * math.sin(beta), l1 + l2 * math.cos(beta))
-
-
-def _design_bounds(l1: float, l2: float, alpha0: float, beta: float, Y_d: float, gamma: float,
-                   eps1: float, eps2: float, speed: float = 1.0) -> tuple[float, float]:
-    """T1bar, T2bar of DESIGN.md §5 for a platform aligned with the travel direction."""
-    R, dl = _arm(l1, l2, beta)
-    X0, Y0 = R * math.cos(alpha0 + dl), R * math.sin(alpha0 + dl)
-    X_d = math.sqrt(R * R - Y_d * Y_d)
-    mu = min(X0, X_d)
-    if abs(Y0 - Y_d) <= eps1:
-        return 0.0, 0.0
-    t1 = math.log(abs(Y0 - Y_d) / eps1) / (gamma * mu)
-    alpha1 = math.asin((Y_d + eps1 * math.copysign(1.0, Y0 - Y_d)) / R) - dl
-    phib = abs(alpha0 - alpha1)
-    X2 = R * math.cos(alpha1 + dl)
-    eta = math.sin(phib) / (phib * X2)
-    t2 = math.log(phib / eps2) / (eta * speed) if phib > eps2 else 0.0
-    return t1, t2
+from tests.kinematics_reference import arm_circle, design_bounds
 
 
 def _thesis_data() -> dict[str, Any]:
@@ -96,7 +70,7 @@ def test_three_robots_move_and_the_slowest_decides_infeasible() -> None:
     # the bounds at the planner's targets, from §5 written out above
     total = {}
     for r in rep.robots:
-        t1, t2 = _design_bounds(1.0, 0.8, 0.6, -1.0, r.Y_d, 2.0, 1e-3, 1e-2)
+        t1, t2 = design_bounds(1.0, 0.8, 0.6, -1.0, r.Y_d, 2.0, 1e-3, 1e-2)
         assert r.Y_0 == pytest.approx(THESIS_Y0, abs=1e-6)
         assert (r.T1_bar, r.T2_bar) == pytest.approx((t1, t2), rel=1e-9)
         total[r.index] = t1 + t2
@@ -119,7 +93,7 @@ def test_two_robots_move_and_both_fit_feasible() -> None:
     data["obstacles"][0]["center"] = [7.0, -0.45]
     rep = feasibility_test(Scenario.model_validate(data))
     assert sorted(r.index for r in rep.robots) == [1, 2]
-    worst = max(sum(_design_bounds(1.0, 0.8, 0.6, -1.0, r.Y_d, 2.0, 1e-3, 1e-2))
+    worst = max(sum(design_bounds(1.0, 0.8, 0.6, -1.0, r.Y_d, 2.0, 1e-3, 1e-2))
                 for r in rep.robots)
     assert worst == pytest.approx(7.349, abs=0.02)
     assert rep.Tc == pytest.approx(7.0 + 1.1292 - math.sqrt(0.55**2 - 0.0531**2), abs=1e-3)
@@ -262,7 +236,7 @@ def test_t1_is_the_sampled_control_law_exactly(gamma: float) -> None:
     res, robots = out.result, out.metrics["feasibility"]["robots"]
     assert res is not None and [r["index"] for r in robots] == [0]
     t1, _ = _measured_times(res, sc.build_team(), robots, 0.0, 1e-3, 1e-2)[0]
-    R, dl = _arm(1.0, 0.8, -1.0)
+    R, dl = arm_circle(1.0, 0.8, -1.0)
     pred = _predicted_t1_sampled(R, dl, 0.6, robots[0]["Y_d"], gamma, 1e-3, sc.control_period,
                                  sc.dt)
     assert t1 == pytest.approx(pred, abs=1e-9)
@@ -283,7 +257,7 @@ def test_t1_matches_the_analytic_law_where_it_is_exact() -> None:
     data = _thesis_data()
     team = Team([(1.0, 0.8)] * 3)
     q0 = np.array(data["team"]["q0"], dtype=float)
-    R, dl = _arm(1.0, 0.8, -1.0)
+    R, dl = arm_circle(1.0, 0.8, -1.0)
     y0 = -0.0175
     ee = team.ee_positions(q0.reshape(-1))[0]  # robot 0 (x, y)
     q0[0, 3] = math.asin(y0 / R) - dl
