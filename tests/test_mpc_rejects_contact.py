@@ -50,8 +50,10 @@ def test_a_plan_that_predicts_contact_is_never_applied() -> None:
             assert r["slack"] is not None and r["slack"] <= s.max_violation, (k, r)
         elif r["mode"] == "safe_stop":
             assert np.all(u == 0.0), (k, u)
+        elif r["mode"] == "hold":  # holds the input of the accepted plan before it
+            assert k > 0 and modes[k - 1] in ("plan", "hold"), (k, modes[k - 1])
         else:
-            assert r["mode"] in ("shifted_plan", "hold"), (k, r["mode"])
+            assert r["mode"] == "shifted_plan", (k, r["mode"])
     for k in rejected:
         assert modes[k] in ("shifted_plan", "safe_stop"), (k, rows[k])
     # the first rejection falls back to the previous plan, and after max_fallback_steps

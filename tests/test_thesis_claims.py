@@ -226,20 +226,33 @@ def _predicted_t1_sampled(R: float, dl: float, alpha0: float, Y_d: float, gamma:
     raise AssertionError("no convergence")
 
 
-@pytest.mark.parametrize("gamma", [1.0, 2.0, 5.0])
-def test_t1_is_the_sampled_control_law_exactly(gamma: float) -> None:
-    """thesis-reconfiguration (robot 0 from Y = 0.2531 to Y_d ~ -0.354 m): the measured T1 equals
-    the step-by-step prediction of u^r = gamma (Y - Y_d) under the controller's zero-order hold
-    (0.05 s), exactly (to the plant step of 0.01 s; the plant integrates alpha exactly)."""
-    sc = Scenario.model_validate(_variant(gamma, 0.3))
+@pytest.mark.parametrize(("gamma", "obstacles"), [(1.0, 1), (2.0, 1), (5.0, 1), (3.0, 2)])
+def test_t1_is_the_sampled_control_law_exactly(gamma: float, obstacles: int) -> None:
+    """thesis-reconfiguration (robot 0 from Y = 0.2531 to Y_d ~ -0.354 m; with the second obstacle
+    robots 1, 2 as well, to Y_d ~ 0.801 m): each robot's measured T1 equals the step-by-step
+    prediction of u^r = gamma (Y - Y_d) under the controller's zero-order hold (0.05 s), exactly
+    (to the plant step of 0.01 s; the plant integrates alpha exactly), whatever the other robots
+    do; u^r is switched off at the first control instant with |Y - Y_d| <= eps1 and stays off,
+    and that instant is the recorded switch time."""
+    data = _variant(gamma, 0.3)
+    if obstacles == 2:
+        data = _second_obstacle(data, [7.0, -0.45])
+    sc = Scenario.model_validate(data)
     out = run_scenario(sc, figures=False)
     res, robots = out.result, out.metrics["feasibility"]["robots"]
-    assert res is not None and [r["index"] for r in robots] == [0]
-    t1, _ = _measured_times(res, sc.build_team(), robots, 0.0, 1e-3, 1e-2)[0]
+    assert res is not None and len(robots) == (1 if obstacles == 1 else 3)
+    team = sc.build_team()
     R, dl = arm_circle(1.0, 0.8, -1.0)
-    pred = _predicted_t1_sampled(R, dl, 0.6, robots[0]["Y_d"], gamma, 1e-3, sc.control_period,
-                                 sc.dt)
-    assert t1 == pytest.approx(pred, abs=1e-9)
+    h = sc.control_period
+    for r in robots:
+        i = r["index"]
+        t1 = _measured_t1(res, team, i, r["Y_d"], 1e-3)
+        pred = _predicted_t1_sampled(R, dl, 0.6, r["Y_d"], gamma, 1e-3, h, sc.dt)
+        assert t1 == pytest.approx(pred, abs=1e-9), i
+        t_off = math.ceil(pred / h - 1e-9) * h  # the first control instant at or after T1
+        assert out.metrics["switch_times"][i] == pytest.approx(t_off, abs=1e-9)
+        ur = res.u[:, 2 + i]
+        assert np.all(ur[res.t >= t_off - 1e-9] == 0.0) and np.all(ur[res.t < t_off - 1e-9] != 0.0)
 
 
 def test_t1_matches_the_analytic_law_where_it_is_exact() -> None:
