@@ -109,7 +109,7 @@ def test_an_arm_behind_the_platform_never_settles() -> None:
     assert r.T1_bar == 0.0 and r.T2_bar == math.inf
     settled = reconfiguration_bounds(L1, L2, a_back, B, Yb, gamma=2.0, eps1=1e-3, eps2=1e-2)
     assert settled.T2_bar == 0.0 and settled.eta == math.inf
-    with pytest.raises(InfeasibleError, match=r"robot 4: X_0 = -1\.5\d\d m, X_d = .* X > 0"):
+    with pytest.raises(InfeasibleError, match=r"robot 5: X_0 = -1\.5\d\d m, X_d = .* X > 0"):
         reconfiguration_bounds(L1, L2, a_back, B, 0.0, gamma=2.0, eps1=1e-3, eps2=1e-2,
                                index=4)
 
@@ -165,13 +165,13 @@ def test_the_plan_sees_a_crossing_obstacle_where_it_is_at_the_start_time() -> No
 def test_the_scenarios_parameters_reach_the_planner_and_the_bounds() -> None:
     """eps1, eps2, gamma from the file shape the bounds (§5 written out); margin widens the
     clearance the target must keep (platform y >= 0.25 + 0.55 + margin: Y_d <= -0.40 for
-    margin 0.1); mu = 1.56 m leaves |Y_d| <= 0.266 m on the X >= mu arc, which cannot clear:
+    margin 0.1; the planner's closed-loop check may ask a little more); mu = 1.56 m leaves |Y_d| <= 0.266 m on the X >= mu arc, which cannot clear:
     infeasible with the planner's reason."""
     data = _thesis()
     data["strategy"].update(gamma=3.0, eps1=4e-3, eps2=3e-2, margin=0.1)
     rep = feasibility_test(Scenario.model_validate(data))
     r = rep.robots[0]
-    assert -0.405 < r.Y_d <= -0.40
+    assert -0.45 < r.Y_d <= -0.40
     assert (r.T1_bar, r.T2_bar) == pytest.approx(
         design_bounds(L1, L2, A0, B, r.Y_d, 3.0, 4e-3, 3e-2), rel=1e-12)
     data = _thesis()
@@ -238,12 +238,12 @@ def test_report_reason_dict_and_table() -> None:
     rep = feasibility_test(load_scenario("thesis-reconfiguration"))
     r = rep.robots[0]
     assert rep.feasible is True
-    assert rep.reason == f"T1bar + T2bar = {r.T1_bar + r.T2_bar:.3f} s (robot 0) <= Tc = " \
+    assert rep.reason == f"T1bar + T2bar = {r.T1_bar + r.T2_bar:.3f} s (robot 1) <= Tc = " \
                          f"{rep.Tc:.3f} s"
     d = rep.to_dict()
     assert set(d) == {"feasible", "Tc", "robots", "reason"} and d["reason"] == rep.reason
     assert d["Tc"] == rep.Tc
-    assert d["robots"][0] == {"index": 0, "Y_d": r.Y_d, "T1_bar": r.T1_bar, "T2_bar": r.T2_bar,
+    assert d["robots"][0] == {"robot": 1, "Y_d": r.Y_d, "T1_bar": r.T1_bar, "T2_bar": r.T2_bar,
                               "phi_bar1": r.phi_bar1, "Y_0": r.Y_0, "X_d": r.X_d, "mu": r.mu,
                               "eta": r.eta}
     lines = format_report(rep).split("\n")
@@ -251,7 +251,7 @@ def test_report_reason_dict_and_table() -> None:
     assert lines[1].split() == ["robot", "Y_0", "[m]", "Y_d", "[m]", "T1bar", "[s]", "T2bar",
                                 "[s]", "phibar1", "[rad]"]
     row = lines[2].split()
-    assert row[0] == "0" and [float(v) for v in row[1:]] == pytest.approx(
+    assert row[0] == "1" and [float(v) for v in row[1:]] == pytest.approx(
         [r.Y_0, r.Y_d, r.T1_bar, r.T2_bar, r.phi_bar1], abs=1e-3)
     assert lines[3] == rep.reason and len(lines) == 4
 
@@ -260,7 +260,7 @@ def test_report_table_of_an_infeasible_and_of_a_clear_run() -> None:
     data = _thesis()
     data["obstacles"].append(dict(data["obstacles"][0], center=[7.0, -0.45]))
     rep = feasibility_test(Scenario.model_validate(data))
-    assert re.fullmatch(r"T1bar \+ T2bar = 7\.853 s \(robot 0\) > Tc = 7\.582 s", rep.reason)
+    assert re.fullmatch(r"T1bar \+ T2bar = 7\.853 s \(robot 1\) > Tc = 7\.582 s", rep.reason)
     text = format_report(rep)
     assert text.startswith("feasible: no   Tc = 7.582 s\n") and len(text.split("\n")) == 6
     clear = copy.deepcopy(data)

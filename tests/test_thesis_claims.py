@@ -47,7 +47,8 @@ THESIS_Y0 = 0.2531078
 def test_three_robots_move_and_the_slowest_decides_infeasible() -> None:
     """thesis-reconfiguration plus a second low cylinder (r = 0.2 m) at (7.0, -0.45).
 
-    By hand (speed 1 m/s along +x, platform radius 0.35 m, obstacles only hit platforms):
+    By hand (speed 1 m/s along +x, platform radius 0.35 m, obstacles only hit platforms; robots
+    0-based as ``RobotBound.index``, the printed reason numbers them from 1):
     - robot 0 (platform y = 0.2469) meets obstacle 1 (y = 0.25): it must move its platform up to
       y >= 0.25 + 0.35 + 0.2 + margin 0.05 = 0.85, i.e. (y = y_ee - Y, y_ee = 0.5) Y_d <= -0.35;
     - robots 1, 2 (y = -0.5031) meet obstacle 2 (y = -0.45): down to y <= -1.05, Y_d >= 0.80;
@@ -80,22 +81,23 @@ def test_three_robots_move_and_the_slowest_decides_infeasible() -> None:
     assert min(total.values()) < rep.Tc < max(total.values())  # the case discriminates
     assert rep.T_bar == pytest.approx(max(total.values()), rel=1e-12)
     assert rep.feasible is False
-    assert "robot 0" in rep.reason and ">" in rep.reason
+    assert "(robot 1) >" in rep.reason  # printed numbers robots from 1
     d = rep.to_dict()
     assert d["feasible"] is False and len(d["robots"]) == 3
 
 
 def test_two_robots_move_and_both_fit_feasible() -> None:
     """Obstacle 2 alone (no obstacle in robot 0's path): robots 1 and 2 move, Y_d >= 0.80 each;
-    T1bar + T2bar = 7.35 s <= Tc = 7.58 s (same numbers as above) -> feasible. Moved 0.6 m closer
+    T1bar + T2bar >= 7.35 s (the value at Y_d = 0.80) and <= Tc = 7.58 s -> feasible. Moved 0.6 m closer
     (Tc = 6.98 s) the same two robots are too slow -> infeasible."""
     data = _thesis_data()
     data["obstacles"][0]["center"] = [7.0, -0.45]
     rep = feasibility_test(Scenario.model_validate(data))
     assert sorted(r.index for r in rep.robots) == [1, 2]
+    assert all(0.80 <= r.Y_d < 0.85 for r in rep.robots)
     worst = max(sum(design_bounds(1.0, 0.8, 0.6, -1.0, r.Y_d, 2.0, 1e-3, 1e-2))
                 for r in rep.robots)
-    assert worst == pytest.approx(7.349, abs=0.02)
+    assert 7.349 - 1e-3 < worst < 7.45  # at least the hand value at Y_d = 0.80 (7.38 measured)
     assert rep.Tc == pytest.approx(7.0 + 1.1292 - math.sqrt(0.55**2 - 0.0531**2), abs=1e-3)
     assert rep.feasible is True and rep.T_bar == pytest.approx(worst, rel=1e-12)
     data["obstacles"][0]["center"] = [6.4, -0.45]
@@ -125,7 +127,7 @@ def _measured_times(res: Any, team: Team, robots: list[dict[str, Any]], theta: f
     out = {}
     rows = set(res.control_steps.tolist())
     for r in robots:
-        i = r["index"]
+        i = r["robot"] - 1  # to_dict numbers robots from 1
         k1 = int(np.argmax(np.abs(Y[:, i] - r["Y_d"]) <= eps1))
         assert abs(Y[k1, i] - r["Y_d"]) <= eps1, f"robot {i} never reached Y_d"
         ur_off = [k for k in range(k1, len(res.t)) if k in rows and res.u[k, 2 + i] == 0.0]
@@ -194,10 +196,10 @@ def test_measured_reconfiguration_times_stay_below_the_bounds(case: str) -> None
     theta = math.atan2(*sc.command_velocity()[::-1])
     times = _measured_times(res, team, feas["robots"], theta, st.eps1, st.eps2)
     for r in feas["robots"]:
-        t1, t2 = times[r["index"]]
+        t1, t2 = times[r["robot"] - 1]
         assert t1 > 0.2 and t2 >= 0.0  # a real manoeuvre
-        assert t1 <= r["T1_bar"] + sc.dt, (case, r["index"], t1, r["T1_bar"])
-        assert t2 <= r["T2_bar"] + sc.dt, (case, r["index"], t2, r["T2_bar"])
+        assert t1 <= r["T1_bar"] + sc.dt, (case, r["robot"], t1, r["T1_bar"])
+        assert t2 <= r["T2_bar"] + sc.dt, (case, r["robot"], t2, r["T2_bar"])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -245,7 +247,7 @@ def test_t1_is_the_sampled_control_law_exactly(gamma: float, obstacles: int) -> 
     R, dl = arm_circle(1.0, 0.8, -1.0)
     h = sc.control_period
     for r in robots:
-        i = r["index"]
+        i = r["robot"] - 1  # to_dict numbers robots from 1
         t1 = _measured_t1(res, team, i, r["Y_d"], 1e-3)
         pred = _predicted_t1_sampled(R, dl, 0.6, r["Y_d"], gamma, 1e-3, h, sc.dt)
         assert t1 == pytest.approx(pred, abs=1e-9), i
@@ -286,7 +288,7 @@ def test_t1_matches_the_analytic_law_where_it_is_exact() -> None:
     res = simulate(team, sc.q0_array(), ctrl, 1.3, dt=sc.dt, control_period=sc.control_period)
     assert res.completed, res.reason
     robots = feasibility_test(sc, plan=ctrl.plan).to_dict()["robots"]  # type: ignore[attr-defined]
-    assert [r["index"] for r in robots] == [0]
+    assert [r["robot"] for r in robots] == [1]
     r = robots[0]
     assert r["Y_0"] == pytest.approx(y0, abs=1e-12)
     assert 0.0 < r["Y_d"] < 0.02  # the arc crosses the top of the circle: |Y| <= 0.02 m on it

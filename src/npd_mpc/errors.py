@@ -22,7 +22,8 @@ class SingularityError(NpdMpcError, ArithmeticError):
     Attributes
     ----------
     robot:
-        0-based index of the offending robot.
+        0-based index of the offending robot (the message numbers robots from 1, as the thesis
+        and every user-facing output do).
     X:
         Its body-frame arm coordinate X_i [m].
     """
@@ -32,7 +33,7 @@ class SingularityError(NpdMpcError, ArithmeticError):
         self.X = X
         self.tol = tol
         super().__init__(
-            f"robot {robot} (0-based) has X_{robot} = {X:.3e} m, within {tol:.1e} m of the "
+            f"robot {robot + 1} has X_{robot + 1} = {X:.3e} m, within {tol:.1e} m of the "
             "singularity X = 0 of the xi_x/xi_y modes; keep the end-effector in front of the "
             "platform (X_i > 0), e.g. with the xi_r / xi_t modes, before commanding u_x, u_y"
         )
@@ -52,3 +53,13 @@ class InfeasibleError(NpdMpcError, RuntimeError):
 
 class SolverError(NpdMpcError, RuntimeError):
     """A numerical solver failed in a way the caller asked to be told about."""
+
+
+class OutputError(NpdMpcError, OSError):
+    """An output file or folder cannot be written (a file in the way, read-only, disk full,
+    a name too long). The message is one line naming the path and how to fix it."""
+
+
+class BatchError(NpdMpcError, RuntimeError):
+    """A batch cannot start or go on: its folder is held by another batch, holds a different
+    batch, its store is not a batch store, or the worker pool broke. The message is one line."""
