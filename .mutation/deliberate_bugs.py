@@ -47,12 +47,13 @@ BUGS = {
 def main(tests: list[str]) -> int:
     with tempfile.TemporaryDirectory(prefix="npd-bugs-") as tmp:
         scratch = Path(tmp)
-        for part in ("src", "tests", "scenarios", "pyproject.toml"):
-            src = ROOT / part
-            if src.is_dir():
-                shutil.copytree(src, scratch / part, ignore=shutil.ignore_patterns("__pycache__"))
-            elif src.exists():
-                shutil.copy2(src, scratch / part)
+        tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True,
+                                 check=True).stdout.splitlines()
+        for rel in tracked:  # the working tree's version of every tracked file
+            src = ROOT / rel
+            if src.is_file():
+                (scratch / rel).parent.mkdir(parents=True, exist_ok=True)
+                shutil.copy2(src, scratch / rel)
         env = {**os.environ, "PYTHONPATH": f"{scratch / 'src'}{os.pathsep}{scratch}"}
         for name, (rel, old, new) in BUGS.items():
             path = scratch / rel
