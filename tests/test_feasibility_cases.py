@@ -216,6 +216,24 @@ def test_obstacles_count_only_as_far_ahead_as_the_run_goes() -> None:
         assert bool(rep.Tc < math.inf) is seen and bool(rep.robots) is seen
 
 
+def test_a_singular_start_posture_is_infeasible_with_its_contact_time() -> None:
+    """Robot 1's arm turned to X = 5e-4 m (< x_tol = 1e-3 m, the simulator's singularity stop),
+    platform kept: no plan, no bounds; Tc is still the thesis's 9.012 s (the platform is where it
+    was; the low obstacle meets platforms only)."""
+    data = _thesis()
+    a = math.acos(5e-4 / R) - DELTA
+    data["team"]["q0"][0][3] = a
+    rep = feasibility_test(Scenario.model_validate(data))
+    assert rep.feasible is False and rep.robots == [] and rep.plan is None
+    assert rep.Tc == pytest.approx(TC_ROBOT0, abs=1e-3)
+    assert re.fullmatch(r"robot 1 has X_1 = 5\.00e-04 m at t = 0 s, within 0\.001 m of the "
+                        r"singularity X = 0 of the xi_x/xi_y modes: the formation cannot be "
+                        r"driven from this posture; move the arm first \(e\.g\. with the xi_r / "
+                        r"xi_t modes\)", rep.reason), rep.reason
+    loose = feasibility_test(Scenario.model_validate(data), x_tol=1e-4)
+    assert loose.reason != rep.reason
+
+
 @pytest.mark.parametrize("missing", ["q0", "world", "velocity"])
 def test_the_team_form_needs_all_four(missing: str) -> None:
     sc = load_scenario("thesis-reconfiguration")
