@@ -118,7 +118,19 @@ def test_a_singular_start_is_refused_at_once() -> None:
 
 
 def test_wall_is_a_recorded_safe_stop_without_route() -> None:
-    m = run_scenario(load_scenario("wall"), figures=False).metrics
+    from npd_mpc.strategies import build_controller
+
+    sc = load_scenario("wall")
+    ctrl = build_controller(sc)
+    team = sc.build_team()
+    from npd_mpc.simulate import simulate
+
+    simulate(team, sc.q0_array(), ctrl, 3.0, dt=sc.dt, control_period=sc.control_period,
+             world=sc.build_world(team))
+    # re-plans without a route keep the one "free" candidate (no duplicate with its own state)
+    assert [c.kind for c in ctrl.candidates].count("free") == 1
+    assert ctrl.active is ctrl.candidates[-1] and ctrl.guidance_ms
+    m = run_scenario(sc, figures=False).metrics
     assert m["status"] == "stalled" and not m["collided"] and m["safe_stop"]
     assert "blocked" in m["safe_stop_reason"]
     assert set(m["mpc_route"]["applied"]) <= {"free"}  # no route within reach

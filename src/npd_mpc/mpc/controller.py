@@ -272,7 +272,8 @@ class MpcController(Controller):
                          if route.kind == "line" and self._q0 is not None else None)
             kept.append(c)
         act = self.active
-        if act is not None and act.label in old and (act.kind == "line" or not plan.routes):
+        if (act is not None and act.kind != "free" and act.label in old
+                and (act.kind == "line" or not plan.routes)):
             # withdrawn (the line's analytic test re-run mid-manoeuvre, or no route within the
             # time left near the end), but kept while its own MPC finds it usable
             kept.append(old.pop(act.label))
