@@ -42,13 +42,14 @@ def test_qdot_takes_lambda_h_in_any_shape() -> None:
     assert np.array_equal(d.qdot(u, lam.reshape(-1, 1)), d.qdot(u, lam))
 
 
-@pytest.mark.xfail(strict=True, reason="reduced.py:50 freezes the caller's array (np.asarray does "
-                   "not copy a float64 array; setflags then acts on it): report of issue 13")
 def test_the_offsets_given_stay_the_callers() -> None:
+    """ReducedModel keeps a read-only copy of the offsets; the caller's array stays writable and
+    later changes to it do not reach the model."""
     team, _ = _team_q(3)
     offsets = np.zeros((3, 2))
-    ReducedModel(team, offsets)
-    offsets[0, 0] = 1.0  # raises ValueError: assignment destination is read-only
+    model = ReducedModel(team, offsets)
+    offsets[0, 0] = 1.0  # (raised "assignment destination is read-only" before the fix)
+    assert model.offsets[0, 0] == 0.0 and not model.offsets.flags.writeable
 
 
 def test_decompose_uses_the_given_singular_tolerance() -> None:

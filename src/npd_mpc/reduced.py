@@ -46,7 +46,7 @@ class ReducedModel:
                 f"got shape {off.shape}"
             )
         self.team = team
-        self.offsets = off
+        self.offsets = off.copy()  # its own, read-only copy (the caller's array stays theirs)
         self.offsets.setflags(write=False)
 
     @classmethod
