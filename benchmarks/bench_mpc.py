@@ -10,7 +10,9 @@ Usage (from the repository root; do-mpc is the optional ``bench`` extra)::
 
 Backends: ``osqp`` (the QP backend, OSQP direct), ``osqp:NAME`` (the QP backend with qp_solver
 NAME through qpsolvers), ``ipopt`` (the NLP backend, IPOPT), ``ipopt:sqp-rti`` / ``ipopt:fatrop``
-(nlp_method), ``do-mpc``. ``--clock cpu`` times with the main thread's CPU clock instead of the
+(nlp_method), ``do-mpc``; a suffix ``@plain`` runs the MPC without the guidance layer (one
+candidate, so one QP / NLP per step: the per-solve figure; the guided MPC solves the active
+candidate and one other in turn, and its guidance re-plans are timed apart). ``--clock cpu`` times with the main thread's CPU clock instead of the
 wall clock (both for this package's steps and do-mpc's), which a loaded machine disturbs less.
 
 Every backend runs the same closed loop: 60 control steps of 0.1 s, the full 5N model as the plant
@@ -149,17 +151,23 @@ def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
         max_ms=float(ms.max()), min_clearance=min(r["min_clearance"] for r in runs),
         grasp_error=max(r["grasp_error"] for r in runs), failures=sum(r["failures"] for r in runs),
         status=",".join(sorted({r["status"] for r in runs})),
+        candidates=float(np.mean([r.get("candidates", 1.0) for r in runs])),
+        guidance_ms=runs[0].get("guidance_ms", {}),
     )
     return out
 
 
 def _settings(scenario: Scenario, backend: str) -> tuple[str, MpcSettings]:
-    """(solver, settings) of a backend name such as 'osqp', 'osqp:piqp', 'ipopt:sqp-rti'."""
-    solver, _, variant = backend.partition(":")
+    """(solver, settings) of a backend name such as 'osqp', 'osqp:piqp', 'ipopt:sqp-rti';
+    a suffix '@plain' turns the guidance off (one candidate per step: the per-solve figure)."""
+    name, _, mode = backend.partition("@")
+    solver, _, variant = name.partition(":")
     st: MpcSettings = scenario.strategy  # type: ignore[assignment]
     if variant:
         key = "qp_solver" if solver == "osqp" else "nlp_method"
         st = MpcSettings.model_validate({**st.model_dump(), key: variant})
+    if mode == "plain":
+        st = MpcSettings.model_validate({**st.model_dump(), "guided": False})
     return solver, st
 
 
@@ -197,6 +205,8 @@ def run(scenario: Scenario, backend: str, steps: int) -> dict[str, Any]:
         "grasp_error": float(np.max(res.grasp_error)),
         "failures": out.get("failure_count", 0),
         "x_progress": float(res.object_path()[-1, 0] - res.object_path()[0, 0]),
+        "candidates": out.get("candidates_per_step", 1.0),
+        "guidance_ms": (out.get("guidance_time_ms") or {}),
     }
 
 
@@ -222,15 +232,19 @@ def ring_scenario(base: Scenario, n: int, horizon: int) -> Scenario:
 
 
 def table(rows: list[dict[str, Any]], ref: float | None) -> str:
-    head = ("| backend | steps | median [ms] | p95 [ms] | max [ms] | p95 / median | max / median "
-            "| median / do-mpc | min clearance [m] | max grasp error [m] | failures | status |")
-    lines = [head, "|" + "---|" * 12]
+    head = ("| backend | steps | QPs / NLPs per step | median [ms] | p95 [ms] | max [ms] "
+            "| p95 / median | max / median | median / do-mpc | guidance re-plans: median / max "
+            "[ms] | min clearance [m] | max grasp error [m] | failures | status |")
+    lines = [head, "|" + "---|" * 14]
     for r in rows:
         ratio = f"{r['median_ms'] / ref:.3f}" if ref else "-"
+        g = r.get("guidance_ms") or {}
+        gtxt = f"{g['median']:.1f} / {g['max']:.1f} ({g['plans']})" if g.get("plans") else "-"
         lines.append(
-            f"| {r['backend']} | {r['steps']} | {r['median_ms']:.2f} | {r['p95_ms']:.2f} | "
+            f"| {r['backend']} | {r['steps']} | {r.get('candidates', 1.0):.2f} | "
+            f"{r['median_ms']:.2f} | {r['p95_ms']:.2f} | "
             f"{r['max_ms']:.2f} | {r['p95_ms'] / r['median_ms']:.2f} | "
-            f"{r['max_ms'] / r['median_ms']:.2f} | {ratio} | {r['min_clearance']:.5f} | "
+            f"{r['max_ms'] / r['median_ms']:.2f} | {ratio} | {gtxt} | {r['min_clearance']:.5f} | "
             f"{r['grasp_error']:.2e} | {r['failures']} | {r['status']} |"
         )
     return "\n".join(lines)
@@ -254,7 +268,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=60)
     ap.add_argument("--repeat", type=int, default=3,
                     help="closed-loop runs per backend, interleaved (statistics pool all steps)")
-    ap.add_argument("--backends", nargs="+", default=["osqp", "ipopt", "ipopt:sqp-rti", "do-mpc"])
+    ap.add_argument("--backends", nargs="+",
+                    default=["osqp", "osqp@plain", "ipopt", "ipopt@plain", "ipopt:sqp-rti@plain",
+                             "do-mpc"],
+                    help="backends: osqp, ipopt, osqp:<qp solver>, ipopt:<nlp method>; suffix "
+                    "@plain for the MPC without guidance (one candidate per step)")
     ap.add_argument("--clock", choices=["wall", "cpu"], default="wall",
                     help="time steps with the wall clock or the main thread's CPU clock")
     ap.add_argument("--scaling", action="store_true", help="also time N = 3, 6, 12 and H = 10, 20, 40")
