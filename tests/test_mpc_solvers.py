@@ -266,3 +266,21 @@ def test_a_failed_refactorisation_is_reported_not_solved_stale() -> None:
     assert be._update(bad.q, bad.l, bad.u, bad.P.data, bad.A.data) is False
     with pytest.raises(Exception):  # noqa: B017 - OSQP's setup refuses it (exit code 4, non-convex)
         be.solve_qp(bad, np.zeros(6))
+
+
+@pytest.mark.parametrize("guided", [False, True])
+def test_sqp_rti_in_closed_loop(guided: bool) -> None:
+    """The structured NLP backend in the controller: its multipliers shift by the stage map of a
+    re-solve, and the guided controller clones it per candidate."""
+    from npd_mpc.simulate import simulate
+
+    sc = load_scenario("bench-standard")
+    st = MpcSettings.model_validate({**sc.strategy.model_dump(), "nlp_method": "sqp-rti",
+                                     "guided": guided})
+    team = sc.build_team()
+    world = sc.build_world(team)
+    ctrl = MpcController(team, st, world, sc.command_velocity(), solver="ipopt")
+    res = simulate(team, sc.q0_array(), ctrl, 0.6, dt=sc.dt, control_period=sc.control_period,
+                   world=world)
+    assert res.status == "completed", res.reason
+    assert all(r["mode"] == "plan" for r in res.info)

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..errors import ConfigurationError
 from ..team import FloatArray
-from .backend import Backend, Subsolution
+from .backend import Backend, Subsolution, stage_index
 from .casadi_ import nlp_bounds, x_row_bounds
 from .clearance import ClearanceModel
 from .problem import INF, ClearanceRows, MpcProblem, Reference
@@ -171,18 +171,17 @@ class StructuredNlpBackend(Backend):
         """Forget the warm start."""
         self._lam_g = self._lam_x = None
 
-    def shift_duals(self, m: int) -> None:
-        """Shift the stored multipliers by ``m`` stages."""
-        if m <= 0:
+    def shift_duals(self, m: int | np.ndarray) -> None:
+        """Shift the stored multipliers by ``m`` stages, or by the stage map ``m`` (H,) (see
+        :func:`~npd_mpc.mpc.backend.stage_index`)."""
+        if np.ndim(m) == 0 and int(m) <= 0:
             return
         lay = self.problem.layout
         h = lay.horizon
         if self._lam_x is not None:
             per = lay.n_z + lay.n_u + lay.k_pairs
             body = self._lam_x[: h * per].reshape(h, per)
-            mm = min(m, h)
-            body[: h - mm] = body[mm:].copy()
-            body[h - mm :] = body[h - 1]
+            body[:] = body[stage_index(m, h, h)]
         if self._lam_g is not None:  # stage 0 has no arm rows: shift stages 1.. by blocks
             self._lam_g = None  # (rows per stage differ at stage 0; start the duals afresh)
 
