@@ -56,6 +56,8 @@ class Candidate:
     usable: bool = False
     better_count: int = 0  # consecutive evaluations beating the active one
     evaluations: int = 0
+    backoff: int = 1  # solves between comparisons (doubles while it loses clearly)
+    wait: int = 0  # solves until its next comparison
 
     def guess(self, t: float, problem: MpcProblem, default: FloatArray) -> FloatArray:
         """Inputs (H, n_u) to linearise at, at time ``t``: the last plan shifted by the elapsed

@@ -314,6 +314,10 @@ class MpcController(Controller):
         target = self._target(z[:2])
         for c in fresh:
             self._solve(c, z, t, target)
+        if self.active is None and fresh:  # the first plan: choose now, not in the first step
+            s = self.settings
+            self.active, _ = Chooser(s.switch_margin, s.switch_confirm).choose(
+                None, fresh, self.candidates)
 
     def _reference(self, c: Candidate, z: FloatArray, target: FloatArray | None) -> Reference:
         pr, s = self.problem, self.settings
@@ -402,8 +406,12 @@ class MpcController(Controller):
 
     def _schedule(self) -> list[Candidate]:
         """The candidates to solve now: all when none is active (or the active one was not
-        usable last time); else the active one, plus one other in turn unless the active one is
-        the usable line candidate."""
+        usable last time); else the active one, plus up to ``candidates_per_step - 1`` others
+        that are due, unless the active one is the usable line candidate. An alternative whose
+        last comparison would not have made it a switch (not usable, or not earlier than the
+        active one by ``switch_margin``) waits twice as many solves before the next one (at
+        most ``MAX_BACKOFF``); one that would is compared again at the next solve (the switch
+        needs ``switch_confirm`` wins in a row)."""
         act = self.active
         if act is None or act not in self.candidates or not act.usable:
             return list(self.candidates)
@@ -412,13 +420,28 @@ class MpcController(Controller):
             return out
         others = [c for c in self.candidates if c is not act and c.kind != "free"
                   and self._near(c)]
+        for c in others:
+            c.wait -= 1
+        due = [c for c in others if c.wait <= 0]
         for _ in range(self.settings.candidates_per_step - 1):
-            if not others:
+            if not due:
                 break
-            self._turn = (self._turn + 1) % len(others)
-            if others[self._turn] not in out:
-                out.append(others[self._turn])
+            self._turn = (self._turn + 1) % len(due)
+            c = due.pop(self._turn)
+            out.append(c)
         return out
+
+    def _back_off(self, evaluated: list[Candidate]) -> None:
+        """After a step's comparisons: set when each compared alternative is due again."""
+        act = self.active
+        if act is None:
+            return
+        for c in evaluated:
+            if c is act:
+                continue
+            lost = not c.usable or c.score > act.score - self.settings.switch_margin
+            c.backoff = min(2 * c.backoff, MAX_BACKOFF) if lost else 1
+            c.wait = c.backoff
 
     # ------------------------------------------------------------------ helpers
     def _target(self, pc: FloatArray) -> FloatArray | None:
@@ -488,6 +511,7 @@ class MpcController(Controller):
                 self.recoveries += 1
             self._fallback_steps = 0
             self.active = chosen
+            self._back_off(evaluated)
             self._plan_u, self._plan_t = chosen.plan_u, t
             u = chosen.plan_u[0].copy()  # type: ignore[index]
             self.route_log.apply(chosen.label, t, why)
@@ -618,6 +642,8 @@ class MpcPrediction:
 
 
 _SINGULAR_X = 1e-3  # [m] |X_i| below which the object modes are singular at the start
+#: Most solves an alternative that lost its comparisons clearly waits before the next one.
+MAX_BACKOFF = 16
 #: Largest distance [m] between two routes of consecutive plans that count as the same route.
 ROUTE_MATCH = 1.0
 #: Length [m] of the stretch of a route compared by the match.
