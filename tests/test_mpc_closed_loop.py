@@ -251,3 +251,34 @@ def test_a_failed_solve_is_retried_at_the_next_call() -> None:
     modes = [r["mode"] for r in res.info]
     # solves 1, 2 at calls 0, 2; solve 3 (call 4) fails; call 5 solves again instead of holding
     assert modes[:7] == ["plan", "hold", "plan", "hold", "shifted_plan", "plan", "hold"]
+
+
+def test_between_solves_the_input_of_the_stage_containing_t_is_held() -> None:
+    """solve_period = 3 prediction steps (0.3 s) at a 0.05 s control period: the calls between
+    two solves apply the accepted plan's input of the stage that contains t (stage 0 for
+    t - t_solve < 0.1 s, stage 1 below 0.2 s, stage 2 below 0.3 s), not its first input again;
+    the call at t_solve + 0.3 s solves."""
+    sc = _fast_control()
+    team = sc.build_team()
+    world = sc.build_world(team)
+    s = sc.strategy.model_copy(update={"solve_period": 0.3})
+    ctrl = MpcController(team, s, world, sc.command_velocity(), solver="osqp")
+    ctrl.reset(0.0, sc.q0_array())
+    step = ctrl.problem.step  # [s] the prediction step (uniform grid)
+    assert step == pytest.approx(0.1)
+    q = sc.q0_array()
+    plans = []
+    for k in range(12):
+        t = 0.05 * k
+        u = ctrl(t, q)
+        mode = ctrl.info()["mode"]
+        if mode == "plan":
+            plans.append((t, ctrl.prediction.u.copy()))
+        else:
+            assert mode == "hold", (k, mode)
+            t_solve, plan_u = plans[-1]
+            stage = int(np.floor((t - t_solve) / step + 1e-9))
+            assert np.array_equal(u, plan_u[stage]), (k, stage)
+    assert [t for t, _ in plans] == pytest.approx([0.0, 0.3])
+    # the plan's stages differ, so holding stage 0 throughout would have been caught
+    assert not np.allclose(plans[0][1][0], plans[0][1][2], atol=1e-6)
