@@ -49,17 +49,6 @@ def _run(job: tuple[dict[str, Any], str, str]) -> dict[str, Any]:
             "route": route.split(" ")[0] if route else ""}
 
 
-def wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95 % Wilson score interval of k successes in n."""
-    if n == 0:
-        return (math.nan, math.nan)
-    p = k / n
-    den = 1 + z * z / n
-    mid = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (mid - half, mid + half)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--count", type=int, default=80, help="scenarios in all (round-robin)")
@@ -69,6 +58,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, help="write the tables as Markdown to this file")
     args = ap.parse_args(argv)
     from npd_mpc.families import generate_batch
+    from npd_mpc.report import wilson
 
     gens = generate_batch(args.family, args.count, args.seed)
     jobs = [(g.data, g.scenario_id, v) for g in gens for v in VARIANTS]

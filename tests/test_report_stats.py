@@ -64,6 +64,16 @@ def test_wilson_against_published_values() -> None:
     assert all(math.isnan(x) for x in wilson(0, 0))
 
 
+def test_wilson_interval_holds_the_rate_exactly() -> None:
+    """lo <= k/n <= hi in floating point for every k of n <= 300 (at k = n the closed form rounds
+    to just below 1 for some n, e.g. 30/30, which broke the error bars of the report's figure)."""
+    for n in range(1, 301):
+        for k in range(n + 1):
+            lo, hi = wilson(k, n)
+            assert 0.0 <= lo <= k / n <= hi <= 1.0, (k, n, lo, hi)
+    assert wilson(30, 30)[1] == 1.0
+
+
 def test_mcnemar_exact_p_values() -> None:
     # two-sided exact binomial test of the discordant pairs, closed forms
     assert mcnemar_exact(5, 0) == pytest.approx(2 * 0.5**5)
