@@ -80,10 +80,12 @@ def _acados() -> Any:
 
 
 def record(horizon: int) -> tuple[list[dict[str, Any]], MpcController]:
-    """The solves of a closed loop of mpc-osqp on bench-standard (horizon, no midpoints)."""
+    """The solves of a closed loop of the plain mpc-osqp (``guided = false``: velocity tracking,
+    the cost the acados problem states) on bench-standard (horizon, no midpoints)."""
     sc = load_scenario(ROOT / "scenarios" / "bench-standard.toml")
     st = MpcSettings.model_validate({**sc.strategy.model_dump(), "horizon": horizon,  # type: ignore[union-attr]
-                                     "midpoints": False, "clearance_refresh": 1})
+                                     "midpoints": False, "clearance_refresh": 1,
+                                     "guided": False})
     team = sc.build_team()
     ctrl = MpcController(team, st, sc.build_world(team), sc.command_velocity(), solver="osqp")
     calls: list[dict[str, Any]] = []
@@ -187,15 +189,16 @@ def acados_step(solver: Any, pr: MpcProblem, call: dict[str, Any], rows: Any) ->
     z0 = call["z0"]
     solver.set(0, "lbx", z0)
     solver.set(0, "ubx", z0)
+    phi = np.broadcast_to(np.asarray(ref.phi_ref, dtype=float), (h, n))  # per stage
     for k in range(h):
         solver.set(k, "x", call["zbar"][k])
         solver.set(k, "u", call["ubar"][k])
         y = np.zeros(pr.model.n_u + n)
         y[:2] = ref.v_ref[k]
-        y[pr.model.n_u :] = ref.phi_ref
+        y[pr.model.n_u :] = phi[k]
         solver.set(k, "yref", y)
     solver.set(h, "x", call["zbar"][h])
-    solver.set(h, "yref", np.asarray(ref.phi_ref, dtype=float))
+    solver.set(h, "yref", phi[-1].copy())
     const = rows.constant(call["zbar"])
     for k in range(1, h + 1):  # block k-1's rows constrain z_k
         g = np.where(rows.active[k - 1][:, None], rows.grad[k - 1], 0.0)

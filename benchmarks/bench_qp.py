@@ -12,8 +12,9 @@ qpsolvers (the form :func:`npd_mpc.mpc.qpsolvers_.to_qpsolvers` builds); "osqp (
 the package's own warm-started OSQP at its closed-loop tolerance, timed in the loop. Accuracy
 against a reference solution (Clarabel at tolerances 1e-10, cross-checked against PIQP when both
 are installed): the largest deviation of the first input u_0 (what the controller applies), the
-largest primal residual, and the relative cost gap. A solver that needs more than ``--cap``
-seconds on a QP is stopped there (its row says so).
+largest primal residual, and the relative cost gap. HiGHS, Clarabel and SCS get ``--cap`` seconds
+as their own time limit per QP; any solver is stopped after a QP that took longer than ``--cap``
+(its row says so).
 """
 
 from __future__ import annotations
@@ -73,6 +74,11 @@ def record(path: str, n_qps: int) -> tuple[list[Any], list[float], list[np.ndarr
     keep = np.unique(np.linspace(0, len(qps) - 1, min(n_qps, len(qps))).astype(int))
     assert ctrl.problem is not None
     return [qps[i] for i in keep], [times[i] for i in keep], [sols[i] for i in keep], ctrl.problem
+
+
+#: the option that bounds a solver's own run time, where it has one (HiGHS once ran for more
+#: than 10 min on one of these QPs); the others are only stopped after a QP that took --cap
+TIME_LIMIT_OPTION = {"highs": "time_limit", "clarabel": "time_limit", "scs": "time_limit_secs"}
 
 
 def solve(prob: Any, solver: str, **opts: Any) -> tuple[np.ndarray | None, float]:
@@ -138,7 +144,8 @@ def main(argv: list[str] | None = None) -> int:
         note = ""
         for p in probs:
             try:
-                x, dt = solve(p, name)
+                limit = {TIME_LIMIT_OPTION[name]: args.cap} if name in TIME_LIMIT_OPTION else {}
+                x, dt = solve(p, name, **limit)
             except Exception as e:  # a solver that cannot take the problem
                 note = f"error: {str(e).splitlines()[0][:60]} "
                 break
