@@ -24,6 +24,11 @@ from npd_mpc.simulate import simulate
 GRASP_TOL = 1e-9  # [m]
 CLEARANCE_TOL = 1e-3  # [m]
 
+#: the QPs' wall-time budget at its largest, for tests that assert the exact sequence of step
+#: modes: on a loaded machine (or under a mutation tester) a QP stopped by the budget would add
+#: a fallback of its own
+UNHURRIED = {"qp_budget": 10.0}
+
 
 @pytest.mark.parametrize("kind", ["mpc-osqp", "mpc-ipopt"])
 @pytest.mark.parametrize("name", ["thesis-reconfiguration", "thesis-offset", "four-robots-diagonal"])
@@ -116,7 +121,7 @@ def test_failed_solves_fall_back_then_stop_then_recover() -> None:
     team = sc.build_team()
     world = sc.build_world(team)
     # the plain MPC (one candidate): the fallback chain itself (guided: tests/test_mpc_guided.py)
-    s = sc.strategy.model_copy(update={"max_fallback_steps": 3, "guided": False})
+    s = sc.strategy.model_copy(update={"max_fallback_steps": 3, "guided": False, **UNHURRIED})
     ctrl = MpcController(team, s, world, sc.command_velocity(), solver="osqp")
     ctrl.reset(0.0, sc.q0_array())
     # subproblem 1 is the warm-up solve of simulate's reset; the solves of calls 4..10 fail
@@ -212,6 +217,7 @@ def _fast_control(name: str = "bench-standard"):
     sc = load_scenario(name)
     data = sc.model_dump(mode="json", exclude_none=True)
     data["control_period"] = 0.05
+    data["strategy"].update(UNHURRIED)
     from npd_mpc.scenario import scenario_from_dict
 
     return scenario_from_dict(data, name)

@@ -26,6 +26,10 @@ def _overtaking_wall():
                           "height": 2.0, "velocity": [-3.0, 0.0]}]
     data["duration"] = 3.2
     data["strategy"]["max_fallback_steps"] = 2
+    # the QPs' wall-time budget at its largest: on a loaded machine (or under a mutation
+    # tester's trampolines) a QP stopped by it fails before the first rejection and the
+    # sequence below starts one step into the fallbacks
+    data["strategy"]["qp_budget"] = 10.0
     return scenario_from_dict(data, "overtaking-wall")
 
 
