@@ -247,3 +247,43 @@ def test_chooser_keeps_the_active_route_until_clearly_beaten() -> None:
     assert ch.choose(left, [left, line, free], [left, line, free])[0] is free
     free.usable = False
     assert ch.choose(left, [left, line, free], [left, line, free]) == (None, "no usable plan")
+
+
+def test_chooser_ranks_kinds_and_says_why() -> None:
+    """The ranking (line < direct = detour = any other route < free, then the score), the
+    reason of every choice word for word, and the confirmation counters: reset on every switch,
+    a tie at exactly the margin does not count."""
+    rank = Chooser.rank
+    assert [rank(_cand("x", k, 5.0)) for k in ("line", "direct", "detour", "free", "other")] == [
+        (0, 5.0), (1, 5.0), (1, 5.0), (2, 5.0), (1, 5.0)]
+    ch = Chooser(switch_margin=1.0, switch_confirm=2)
+    left, right = _cand("left", "detour", 10.0), _cand("right", "direct", 10.0)
+    cands = [left, right]
+
+    def counts(n: int) -> None:
+        for c in cands:
+            c.better_count = n
+
+    counts(5)
+    assert ch.choose(None, cands, cands) == (left, "start")
+    assert [c.better_count for c in cands] == [0, 0]
+    gone = _cand("gone", "detour", 1.0)
+    counts(5)
+    assert ch.choose(gone, cands, cands) == (left, "route withdrawn")
+    assert [c.better_count for c in cands] == [0, 0]
+    assert ch.choose(left, cands, cands) == (left, "")  # kept: no reason
+    right.score = 9.0  # better by exactly the margin: not better
+    right.better_count = 1
+    assert ch.choose(left, cands, cands) == (left, "") and right.better_count == 0
+    right.score = 8.5
+    assert ch.choose(left, cands, cands) == (left, "") and right.better_count == 1
+    left.better_count = 4
+    assert ch.choose(left, cands, cands) == (right, "right faster by 1.50 s")
+    assert [c.better_count for c in cands] == [0, 0]
+    # an active candidate that was not evaluated this step counts as unusable
+    counts(3)
+    assert ch.choose(left, [right], cands) == (right, "left not usable")
+    assert [c.better_count for c in cands] == [0, 0]
+    # a candidate of a better kind wins at once, whatever the scores
+    line = _cand("line", "line", 50.0)
+    assert ch.choose(right, [right, line], [right, line]) == (line, "line candidate usable")
