@@ -6,6 +6,7 @@ infeasible, with that reason)."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from npd_mpc.simulate import simulate
 from npd_mpc.strategies.reconfiguration import (
     ReconfigurationController,
     ReconfigurationRollout,
+    hold_in_closed_loop,
     plan_reconfiguration,
 )
 
@@ -125,3 +127,52 @@ def test_accepted_plans_keep_their_margin_in_simulate(family: str, seed: int, in
     assert m["plan"]["moving_robots"]
     assert m["min_clearance"] >= sc.strategy.margin, m["min_clearance"]
     assert m["plan"]["closed_loop_clearance"] <= m["min_clearance"] + SAME
+
+
+def test_the_refusal_says_what_was_tried_word_for_word() -> None:
+    """hold_in_closed_loop's message when no raised sweep margin holds either: the first plan's
+    failure, every raised margin tried and the best clearance reached, the way out."""
+    sc = _swinging()
+    team, world, s = sc.build_team(), sc.build_world(), sc.strategy
+    rigid = plan_reconfiguration(team, sc.q0_array(), world, sc.command_velocity(), sc.duration,
+                                 margin=s.margin, closed_loop=False)
+    with pytest.raises(InfeasibleError) as err:
+        hold_in_closed_loop(team, sc.q0_array(), world, sc.command_velocity(), sc.duration, rigid)
+    m = re.fullmatch(
+        r"the reconfiguration the rigid sweep admits \(no robot moving\) does not keep the margin "
+        r"0\.05 m in closed loop: robot 2's platform to obstacle 1 comes to (0\.0\d{3}) m at "
+        r"t = \d+\.\d\d s, nor with the sweep margin raised by 0\.01, 0\.02, 0\.04, 0\.08 m "
+        r"\(best (0\.0\d{3}) m\); go round as a whole \(strategy 'offset' or 'potential'\)",
+        str(err.value))
+    assert m is not None, str(err.value)
+    first, best = float(m[1]), float(m[2])
+    assert 0.0 < first <= best < s.margin
+
+
+def test_the_closed_loop_check_uses_its_parameters_and_the_sweep_cache() -> None:
+    """four-robots-diagonal: the rigid plan breaks the margin in closed loop, the sweep margin
+    raised by 0.01 m holds. Its defaults are the scenario's settings (same plan as with them
+    given), the gain gamma reaches the rollout (another gamma, another closed-loop clearance),
+    and the re-plan adds to the rigid plan's sweep cache rather than starting a new one."""
+    sc = load_scenario("four-robots-diagonal")
+    team, world, s = sc.build_team(), sc.build_world(), sc.strategy
+    args = (team, sc.q0_array(), world, sc.command_velocity(), sc.duration)
+    assert (s.margin, s.mu, s.gamma, s.eps1, sc.dt, sc.control_period) == (
+        0.05, 0.3, 2.0, 1e-3, 0.01, 0.05)
+
+    def rigid():
+        return plan_reconfiguration(*args, margin=s.margin, closed_loop=False)
+
+    r = rigid()
+    cached = len(r.sweep_cache)
+    held = hold_in_closed_loop(*args, r)
+    assert held is not r and held.notes == ["sweep margin raised by 0.01 m to hold in closed loop"]
+    assert held.sweep_margin == pytest.approx(0.06, abs=1e-12)
+    assert held.sweep_cache is r.sweep_cache and len(held.sweep_cache) > cached
+    given = hold_in_closed_loop(*args, rigid(), margin=0.05, mu=0.3, t0=0.0, gamma=2.0,
+                                eps1=1e-3, dt=0.01, control_period=0.05)
+    assert given.closed_loop_clearance == pytest.approx(held.closed_loop_clearance, abs=1e-12)
+    assert np.array_equal(given.Y_d, held.Y_d, equal_nan=True)
+    fast = hold_in_closed_loop(*args, rigid(), gamma=4.0)
+    # [m] measured 0.0539 (gamma = 2) and 0.0505 (gamma = 4)
+    assert abs(fast.closed_loop_clearance - held.closed_loop_clearance) > 1e-3
