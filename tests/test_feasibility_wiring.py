@@ -114,3 +114,17 @@ def test_the_verdict_is_about_the_plan_that_held_in_closed_loop(
     assert rep.robots[0].T1_bar != admitted.robots[0].T1_bar
     assert rep.feasible == (rep.T_bar <= rep.Tc)
     assert f"(robot {moving + 1})" in rep.reason
+
+
+def test_a_given_plan_whose_bounds_cannot_be_computed_is_infeasible_with_the_reason() -> None:
+    """thesis-swing (robot 1's arm behind its platform, X_1 = -0.745 m) with a given plan that
+    moves robots 2 and 1: robot 2's bounds are computed, robot 1's arc would cross X = 0; the
+    report is infeasible, keeps robot 2's bounds, says why and keeps the plan it is about."""
+    rec = feas.feasibility_test(load_scenario("thesis-reconfiguration")).plan
+    plan = dataclasses.replace(rec, moving=[1, 0], Y_d=np.array([0.3, -0.4, np.nan]))
+    rep = feas.feasibility_test(load_scenario("thesis-swing"), plan=plan)
+    assert rep.feasible is False
+    assert rep.Tc == float("inf")  # no obstacle
+    assert [r.index for r in rep.robots] == [1] and rep.robots[0].Y_d == -0.4
+    assert rep.reason == "robot 1: X_0 = -0.745 m, X_d = 1.554 m; the arc must stay in X > 0"
+    assert rep.plan is plan
