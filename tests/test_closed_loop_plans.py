@@ -5,6 +5,7 @@ infeasible, with that reason)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 
@@ -17,6 +18,7 @@ from npd_mpc.feasibility import feasibility_test
 from npd_mpc.run import run_scenario
 from npd_mpc.scenario import Scenario, load_scenario
 from npd_mpc.simulate import simulate
+from npd_mpc.strategies.base import arm_points
 from npd_mpc.strategies.reconfiguration import (
     ReconfigurationController,
     ReconfigurationRollout,
@@ -176,3 +178,118 @@ def test_the_closed_loop_check_uses_its_parameters_and_the_sweep_cache() -> None
     fast = hold_in_closed_loop(*args, rigid(), gamma=4.0)
     # [m] measured 0.0539 (gamma = 2) and 0.0505 (gamma = 4)
     assert abs(fast.closed_loop_clearance - held.closed_loop_clearance) > 1e-3
+    # eps1 reaches the rollout: stopping 2 cm short of the targets needs 0.02 m more sweep margin
+    # (measured 0.0511 m in closed loop)
+    coarse = hold_in_closed_loop(*args, rigid(), eps1=0.02)
+    assert coarse.notes == ["sweep margin raised by 0.02 m to hold in closed loop"]
+    assert abs(coarse.closed_loop_clearance - held.closed_loop_clearance) > 1e-3
+
+
+def test_a_plan_is_checked_at_the_sweep_margin_it_was_planned_with() -> None:
+    """A plan swept with margin + 0.01 m is checked as it is (no re-plan) and noted as raised by
+    0.01 m; a plan that says nothing of its sweep (NaN, e.g. made by hand) is checked as it is
+    and not noted."""
+    sc = load_scenario("four-robots-diagonal")
+    team, world, s = sc.build_team(), sc.build_world(), sc.strategy
+    args = (team, sc.q0_array(), world, sc.command_velocity(), sc.duration)
+    held = plan_reconfiguration(*args, margin=s.margin)
+    assert held.sweep_margin == pytest.approx(0.06, abs=1e-12)
+    again = dataclasses.replace(held, closed_loop_clearance=None, notes=[])
+    out = hold_in_closed_loop(*args, again)
+    assert out is again
+    assert out.notes == ["sweep margin raised by 0.01 m to hold in closed loop"]
+    assert out.closed_loop_clearance == pytest.approx(held.closed_loop_clearance, abs=1e-12)
+    by_hand = dataclasses.replace(held, sweep_margin=math.nan, closed_loop_clearance=None,
+                                  notes=[])
+    out = hold_in_closed_loop(*args, by_hand)
+    assert out is by_hand and out.notes == []
+    assert out.closed_loop_clearance == pytest.approx(held.closed_loop_clearance, abs=1e-12)
+
+
+def _crossing() -> Scenario:
+    """thesis-reconfiguration with a low cylinder crossing the path downwards at 0.5 m/s from
+    (6, 5.25): where it is when the formation passes x = 6 depends on the start time."""
+    data = load_scenario("thesis-reconfiguration").model_dump(mode="json")
+    data["obstacles"][0].update(center=[6.0, 5.25], velocity=[0.0, -0.5])
+    return Scenario.model_validate(data)
+
+
+def test_the_closed_loop_check_runs_from_the_start_time() -> None:
+    """The check rolls out from t0 (default 0): its clearance is the rollout's from that start,
+    and it differs between starts (measured 0.166, 0.096, 0.054 m for t0 = 0, 1, 3 s)."""
+    sc = _crossing()
+    team, world = sc.build_team(), sc.build_world()
+    q0, v = sc.q0_array(), sc.command_velocity()
+    seen = []
+    for t0 in (None, 1.0, 3.0):
+        start = 0.0 if t0 is None else t0
+        rigid = plan_reconfiguration(team, q0, world, v, 20.0, t0=start, closed_loop=False)
+        kw = {} if t0 is None else {"t0": t0}
+        held = hold_in_closed_loop(team, q0, world, v, 20.0, rigid, **kw)
+        roll = ReconfigurationRollout(team, world, v, 20.0, t0=start)
+        expected = roll.check(q0, held.Y_d, 0.05)
+        assert expected.ok
+        assert held.closed_loop_clearance == pytest.approx(expected.clearance, abs=1e-12)
+        seen.append(held.closed_loop_clearance)
+    assert min(abs(a - b) for a, b in [(seen[0], seen[1]), (seen[1], seen[2]),
+                                       (seen[0], seen[2])]) > 1e-2
+
+
+GO_ROUND = r"; go round as a whole \(strategy 'offset' or 'potential'\)"
+
+
+def test_a_re_plan_the_sweep_cannot_find_ends_the_search_and_is_said() -> None:
+    """_swinging with a 0.23 m margin: the rigid plan and the one raised by 0.01 m fail in
+    closed loop (the swinging platform comes to 0.166 m of its neighbour), at +0.02 m robot 2
+    must move and no target clears: the refusal says both, and the way out once."""
+    sc = _swinging()
+    team, world = sc.build_team(), sc.build_world()
+    args = (team, sc.q0_array(), world, sc.command_velocity(), sc.duration)
+    rigid = plan_reconfiguration(*args, margin=0.23, closed_loop=False)
+    with pytest.raises(InfeasibleError) as err:
+        hold_in_closed_loop(*args, rigid, margin=0.23)
+    text = str(err.value)
+    m = re.fullmatch(
+        r"the reconfiguration the rigid sweep admits \(no robot moving\) does not keep the margin "
+        r"0\.23 m in closed loop: robot 2's platform to robot 3's platform comes to (0\.\d{4}) m "
+        r"at t = \d+\.\d\d s, nor with the sweep margin raised by 0\.01 m \(best (0\.\d{4}) m\)"
+        r"; with the sweep margin raised by 0\.02 m: robot 2 must move, but no target Y_2\^d on "
+        r"its arm circle \(\|Y\| <= \d\.\d{3} m for X >= mu = 0\.3 m\) clears the obstacles by "
+        r"0\.25 m without driving its platform into another" + GO_ROUND, text)
+    assert m is not None, text
+    assert float(m[1]) <= float(m[2]) < 0.23
+
+
+def test_a_plan_swept_with_the_largest_raise_is_refused_without_re_plans() -> None:
+    """A rigid plan swept with margin + 0.08 m (the largest raise) that fails in closed loop:
+    nothing more is tried, and the refusal says no raise."""
+    sc = _swinging()
+    team, world = sc.build_team(), sc.build_world()
+    args = (team, sc.q0_array(), world, sc.command_velocity(), sc.duration)
+    rigid = plan_reconfiguration(*args, margin=0.13, closed_loop=False)
+    with pytest.raises(InfeasibleError) as err:
+        hold_in_closed_loop(*args, rigid, margin=0.05)
+    assert re.fullmatch(
+        r"the reconfiguration the rigid sweep admits \(no robot moving\) does not keep the margin "
+        r"0\.05 m in closed loop: robot 2's platform to obstacle 1 comes to 0\.0\d{3} m at "
+        r"t = \d+\.\d\d s" + GO_ROUND, str(err.value)), str(err.value)
+
+
+def test_a_singular_start_fails_every_plan_without_a_clearance() -> None:
+    """Robot 1's arm straight ahead of its platform (X_1 = 0): every plan tried fails at the
+    start with no clearance to report, and the refusal says so."""
+    sc = load_scenario("thesis-reconfiguration")
+    team, world = sc.build_team(), sc.build_world()
+    q = sc.q0_array().copy()
+    q[3] = math.pi / 2 - math.atan2(team.l2[0] * math.sin(q[4]),
+                                    team.l1[0] + team.l2[0] * math.cos(q[4]))
+    assert abs(arm_points(team, q)[0, 0]) < 1e-12
+    args = (team, q, world, sc.command_velocity(), sc.duration)
+    rigid = plan_reconfiguration(*args, closed_loop=False)
+    with pytest.raises(InfeasibleError) as err:
+        hold_in_closed_loop(*args, rigid)
+    assert re.fullmatch(
+        r"the reconfiguration the rigid sweep admits \(robot 1 to Y\^d = [-\d.]+ m\) does not "
+        r"keep the margin 0\.05 m in closed loop: a singular arm \(\|X_i\| < x_tol\) at "
+        r"t = 0\.00 s, nor with the sweep margin raised by 0\.01, 0\.02, 0\.04, 0\.08 m "
+        r"\(none with a finite clearance\)" + GO_ROUND, str(err.value)), str(err.value)

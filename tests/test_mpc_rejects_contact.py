@@ -69,3 +69,17 @@ def test_a_plan_that_predicts_contact_is_never_applied() -> None:
     assert modes[run[-1]] == "safe_stop"
     assert ctrl.fallbacks["shifted_plan"] >= 1 and ctrl.fallbacks["safe_stop"] >= 1
     assert sum(ctrl.failures.values()) >= len(rejected)
+    # each failed step is counted under its cause: the solver's status when it gave no usable
+    # plan, "slack" for a plan predicting more clearance slack than max_violation, else
+    # "blocked" (a usable plan that makes too little progress); a stop of a blocked path that
+    # ends the run is no failure
+    failed = [r for r in rows[:-1] if r["mode"] in ("shifted_plan", "safe_stop")]
+    if rows[-1]["mode"] in ("shifted_plan", "safe_stop") and "safe_stop_reason" not in rows[-1]:
+        failed.append(rows[-1])
+    causes: dict[str, int] = {}
+    for r in failed:
+        key = r["status"] if r["status"] not in ("solved", "inaccurate") else (
+            "slack" if r["slack"] is not None and r["slack"] > s.max_violation else "blocked")
+        causes[key] = causes.get(key, 0) + 1
+    assert ctrl.failures == causes
+    assert causes.get("slack", 0) == len(rejected)

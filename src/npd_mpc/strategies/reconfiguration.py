@@ -61,6 +61,8 @@ _PATH_SAMPLES = 8  # intermediate arm poses checked against the other platforms
 #: obstacle (four-robots-diagonal: 0.8 mm, held at +0.01 m) and up to ~8 cm where they are still
 #: turning (family scenarios of the reference batch held only at +0.08 m).
 EXTRA_SWEEP_MARGINS = (0.0, 0.01, 0.02, 0.04, 0.08)
+#: The way out every refusal of the planner ends with (once).
+GO_ROUND = "go round as a whole (strategy 'offset' or 'potential')"
 
 
 @dataclass
@@ -265,8 +267,7 @@ def _plan_by_sweep(team: Team, q0: FloatArray, world: World, frame: TravelFrame,
         if obj < margin:
             raise InfeasibleError(
                 f"the grasped object itself comes within {obj:.4f} m of an obstacle (margin "
-                f"{margin:g} m): internal reconfiguration cannot avoid it; go round as a whole "
-                "(strategy 'offset' or 'potential')"
+                f"{margin:g} m): internal reconfiguration cannot avoid it; {GO_ROUND}"
             )
     per_robot = [float(sweep[owners == i].min()) for i in range(n)]
     moving = [i for i, c in enumerate(per_robot) if c < sweep_margin]
@@ -308,8 +309,7 @@ def _plan_by_sweep(team: Team, q0: FloatArray, world: World, frame: TravelFrame,
             raise InfeasibleError(
                 f"robot {i + 1} must move, but no target Y_{i + 1}^d on its arm circle "
                 f"(|Y| <= {y_max:.3f} m for X >= mu = {mu:g} m) clears the obstacles by "
-                f"{sweep_margin:g} m without driving its platform into another; go round as a "
-                "whole (strategy 'offset' or 'potential')"
+                f"{sweep_margin:g} m without driving its platform into another; {GO_ROUND}"
             )
         Y_d[i], alpha_d[i], q = chosen[0], chosen[1], chosen[2]
         X_d[i] = circle.xy(chosen[1])[0]
@@ -400,7 +400,8 @@ def hold_in_closed_loop(
                 plan = _plan_by_sweep(team, qq, world, frame, duration, margin, margin + extra,
                                       mu, t0, cache)
             except InfeasibleError as e:
-                stop = f"; with the sweep margin raised by {extra:g} m: {e}"
+                reason = str(e).removesuffix(f"; {GO_ROUND}")  # said once, at the end
+                stop = f"; with the sweep margin raised by {extra:g} m: {reason}"
                 break
         same = next((c for p, c in tried if p.moving == plan.moving
                      and np.array_equal(p.Y_d, plan.Y_d, equal_nan=True)), None)
@@ -414,6 +415,7 @@ def hold_in_closed_loop(
         tried.append((plan, check))
     first, c = tried[0]
     best = max((ch.clearance for _, ch in tried if math.isfinite(ch.clearance)), default=math.nan)
+    best_is = f"best {best:.4f} m" if math.isfinite(best) else "none with a finite clearance"
     raised = ", ".join(f"{x:g}" for x in extras[1 : len(tried)])
     what = rollout.steps.explain(c)
     at = (f"{what} comes to {c.clearance:.4f} m at t = {c.t:.2f} s"
@@ -421,9 +423,9 @@ def hold_in_closed_loop(
     raise InfeasibleError(
         f"the reconfiguration the rigid sweep admits ({_targets(first)}) does not keep the "
         f"margin {margin:g} m in closed loop: {at}"
-        + (f", nor with the sweep margin raised by {raised} m (best {best:.4f} m)" if raised
+        + (f", nor with the sweep margin raised by {raised} m ({best_is})" if raised
            else "")
-        + stop + "; go round as a whole (strategy 'offset' or 'potential')"
+        + stop + f"; {GO_ROUND}"
     )
 
 

@@ -1,0 +1,249 @@
+"""What one MPC step decides and records (``MpcController.__call__``), step by step: the safe
+stop of a blocked path, the retry of every other candidate when the active one fails, the
+fallbacks' counters, the inputs and references each solve is given, the step clock. Each test
+states the rule it checks; none compares the controller with its own output."""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any
+
+import numpy as np
+import pytest
+
+import npd_mpc.mpc.controller as controller_module
+from npd_mpc.mpc import build_mpc_controller
+from npd_mpc.mpc.backend import OK_STATUSES, Subsolution
+from npd_mpc.mpc.osqp_ import OsqpBackend
+from npd_mpc.mpc.problem import MpcProblem
+from npd_mpc.scenario import Scenario, load_scenario, rotate_scenario
+from npd_mpc.simulate import simulate
+
+#: OSQP without its wall-clock budget, so that a loaded machine cannot change a step's outcome
+UNHURRIED = {"qp_budget": 10.0}
+
+
+def _with(sc: Scenario, **strategy: Any) -> Scenario:
+    return sc.model_copy(update={"strategy": sc.strategy.model_copy(update=strategy)})
+
+
+class _Recorder:
+    """A controller wrapper for ``simulate`` that calls ``before(k)`` ahead of call k (0-based)
+    and keeps the MPC's prediction after each call."""
+
+    def __init__(self, ctrl, before=None) -> None:
+        self.ctrl, self.before, self.calls = ctrl, before, 0
+        self.predictions: list[Any] = []
+        self.candidates: list[int] = []  # how many candidates the controller had at each call
+
+    def reset(self, t0, q0) -> None:
+        self.ctrl.reset(t0, q0)
+
+    def __call__(self, t, q):
+        if self.before is not None:
+            self.before(self.calls)
+        self.calls += 1
+        u = self.ctrl(t, q)
+        self.predictions.append(self.ctrl.prediction)
+        self.candidates.append(len(self.ctrl.candidates))
+        return u
+
+    def __getattr__(self, name):
+        return getattr(self.ctrl, name)
+
+
+def _run(sc: Scenario, ctrl, duration: float | None = None):
+    team = sc.build_team()
+    return simulate(team, sc.q0_array(), ctrl, sc.duration if duration is None else duration,
+                    dt=sc.dt, control_period=sc.control_period, world=sc.build_world(team))
+
+
+def _fail_when(monkeypatch, flag: dict[str, bool]) -> None:
+    """Every OSQP subproblem fails while ``flag["on"]`` (solver failure injection)."""
+    orig = OsqpBackend._subproblem
+
+    def sub(self, *args, **kwargs):
+        if flag["on"]:
+            return Subsolution("failed", None, 0, math.inf, "injected failure")
+        return orig(self, *args, **kwargs)
+
+    monkeypatch.setattr(OsqpBackend, "_subproblem", sub)
+
+
+STOP = (r"path blocked: less than {pct}% of the commanded progress possible for {stall} s up to "
+        r"t = (\d+\.\d\d) s \(status (\w+), predicted min clearance ([-\w.]+) m{tail}\)")
+
+
+def test_a_blocked_path_is_one_recorded_stop_after_the_stall_time() -> None:
+    """The wall (no route round it within reach: one candidate): the run ends with one safe stop,
+    ``stall_time`` after the path was first found blocked, recorded in the last step's info
+    with the reason that names the progress threshold and that no route is within reach."""
+    sc = _with(load_scenario("wall"), blocked_progress=0.6, **UNHURRIED)
+    s = sc.strategy
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = _run(sc, ctrl)
+    assert res.status == "stopped" and ctrl.done
+    last = res.info[-1]
+    assert last["mode"] == "safe_stop"
+    assert last["safe_stop_reason"] == ctrl.safe_stop_reason
+    assert all("safe_stop_reason" not in r for r in res.info[:-1])
+    assert ctrl.fallbacks["safe_stop"] == 1 and ctrl.summary()["safe_stop"] is True
+    m = re.fullmatch(STOP.format(pct=60, stall=f"{s.stall_time:g}", tail=", no route within reach"),
+                     ctrl.safe_stop_reason)
+    assert m is not None, ctrl.safe_stop_reason
+    assert float(m[1]) == pytest.approx(last["t"], abs=5e-3)
+    assert len(ctrl.candidates) == 1
+    assert last["t"] - ctrl._stall_since == pytest.approx(s.stall_time, abs=1e-9)
+    for r in res.info:
+        assert r["route"] == ctrl.candidates[0].label != ""
+        assert r["candidates_solved"] == 1
+
+
+def test_when_the_active_route_fails_every_other_is_tried_then_the_stop_is_recorded(
+        monkeypatch) -> None:
+    """bench-standard, guided (several candidates): from call 12 on every solve fails. Before,
+    a step solves the active candidate and at most one other; at the first failing call every
+    candidate is solved; then the last plan is followed (shifted) for ``max_fallback_steps``
+    calls, the team stops, and ``stall_time`` later the stop is recorded — without "no route
+    within reach", since routes exist."""
+    sc = _with(load_scenario("bench-standard"), max_fallback_steps=3, stall_time=0.5,
+               **UNHURRIED)
+    s = sc.strategy
+    flag = {"on": False}
+    _fail_when(monkeypatch, flag)
+    first = 12
+    rec = _Recorder(build_mpc_controller(sc, "osqp"),
+                    before=lambda k: flag.update(on=k >= first))
+    res = _run(sc, rec, duration=4.0)
+    ctrl, info = rec.ctrl, res.info
+    n = rec.candidates
+    assert min(n) >= 2 and res.status == "stopped"
+    assert [r["mode"] for r in info[:first]] == ["plan"] * first
+    assert all(r["status"] in OK_STATUSES for r in info[:first])
+    assert any(r["candidates_solved"] < m for r, m in zip(info[:first], n))
+    assert info[first]["candidates_solved"] == n[first]
+    modes = [r["mode"] for r in info[first:]]
+    k = s.max_fallback_steps
+    assert modes[:k] == ["shifted_plan"] * k and set(modes[k:]) == {"safe_stop"}
+    assert ctrl.failures == {"failed": len(info) - first}
+    assert ctrl.fallbacks == {"shifted_plan": k, "safe_stop": len(modes) - k + 1}
+    active = info[first - 1]["route"]
+    assert active and all(r["route"] == active for r in info[first:])
+    # the first shifted step applies the last plan's input of the stage containing t
+    plan = rec.predictions[first - 1]
+    t = info[first]["t"]
+    stage = int(np.flatnonzero(plan.t[:-1] <= t + 1e-9)[-1])
+    assert stage >= 1
+    assert np.array_equal(res.u[res.control_steps[first]], plan.u[stage])
+    m = re.fullmatch(STOP.format(pct=round(100 * s.blocked_progress), stall="0.5", tail=""),
+                     ctrl.safe_stop_reason)
+    assert m is not None, ctrl.safe_stop_reason
+    assert m[2] == "failed"
+    assert info[-1]["safe_stop_reason"] == ctrl.safe_stop_reason
+
+
+def test_a_single_candidate_failing_from_the_start_stops_without_a_route(monkeypatch) -> None:
+    """Plain MPC (one candidate), every solve fails from the first: no plan to follow, so every
+    step is a safe stop with zero input, no route is active, and the stop is recorded after
+    ``stall_time``."""
+    sc = _with(load_scenario("bench-standard"), guided=False, stall_time=0.3, **UNHURRIED)
+    _fail_when(monkeypatch, {"on": True})
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = _run(sc, ctrl, duration=1.0)
+    assert res.status == "stopped"
+    assert {r["mode"] for r in res.info} == {"safe_stop"}
+    assert np.all(res.u[res.control_steps] == 0.0)
+    assert all(r["route"] == "" for r in res.info)
+    assert ctrl.failures == {"failed": len(res.info)}
+    assert ctrl.safe_stop_reason.startswith("path blocked")
+
+
+def test_the_free_candidate_is_given_the_applied_input_the_target_and_its_direction(
+        monkeypatch) -> None:
+    """Plain MPC with two waypoints at a right angle: every solve's reference is built from the
+    input applied at the previous call (the rate penalty's u_prev), the waypoint being
+    approached, and a heading pointing at it whenever it is more than 0.5 m away."""
+    base = load_scenario("bench-standard").model_dump(mode="json", exclude_none=True)
+    base["obstacles"] = []
+    base["command"] = {"velocity": [0.7, 0.0], "waypoints": [[0.0, 0.0], [0.0, 2.0]]}
+    sc = _with(Scenario.model_validate(base), guided=False, **UNHURRIED)
+    seen: list[tuple[np.ndarray, Any, Any, Any]] = []
+    orig = MpcProblem.reference
+
+    def spy(self, z, velocity, u_prev=None, goal=None, heading=None, *args, **kwargs):
+        seen.append((np.array(z), None if u_prev is None else np.array(u_prev),
+                     None if goal is None else np.array(goal), heading))
+        return orig(self, z, velocity, u_prev, goal, heading, *args, **kwargs)
+
+    monkeypatch.setattr(MpcProblem, "reference", spy)
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = _run(sc, ctrl, duration=4.0)
+    assert len(seen) >= len(res.info) >= 10
+    calls = seen[-len(res.info):]
+    wps = np.array(sc.command.waypoints)
+    prev = np.zeros(ctrl.team.n_u)
+    reached_second = False
+    for k, (z, u_prev, goal, heading) in enumerate(calls):
+        assert u_prev is not None and np.array_equal(u_prev, prev), k
+        prev = res.u[res.control_steps[k]]
+        assert goal is not None and min(np.hypot(*(goal - w)) for w in wps) < 1e-12
+        reached_second |= bool(np.hypot(*(goal - wps[1])) < 1e-12)
+        d = goal - z[:2]
+        if np.hypot(*d) > 0.5:
+            assert heading == pytest.approx(math.atan2(d[1], d[0]), abs=1e-12), k
+    assert reached_second
+
+
+def test_a_controller_called_before_reset_resets_at_that_call() -> None:
+    """Called without reset, the controller resets itself at (t, q) of the call: its first
+    input is that of a controller reset at (t, q) explicitly."""
+    sc = _with(load_scenario("bench-standard"), **UNHURRIED)
+    q0 = sc.q0_array()
+    lazy = build_mpc_controller(sc, "osqp")
+    u_lazy = lazy(0.7, q0)
+    explicit = build_mpc_controller(sc, "osqp")
+    explicit.reset(0.7, q0)
+    u = explicit(0.7, q0)
+    assert np.array_equal(u_lazy, u) and np.any(u != 0.0)
+    assert lazy.route_log.to_dict() == explicit.route_log.to_dict()
+
+
+def test_the_step_time_is_the_controller_clock_in_ms(monkeypatch) -> None:
+    """``solve_ms`` is 1000 x the controller's clock difference over the step: with a clock
+    that ticks 1 ms per reading, a whole number of ms."""
+    class Clock:
+        now = 100.0
+
+        @classmethod
+        def perf_counter(cls) -> float:
+            cls.now += 1e-3
+            return cls.now
+
+    monkeypatch.setattr(controller_module, "time", Clock)
+    sc = _with(load_scenario("bench-standard"), **UNHURRIED)
+    res = _run(sc, build_mpc_controller(sc, "osqp"), duration=0.5)
+    for r in res.info:
+        assert r["solve_ms"] >= 1.0 and r["solve_ms"] == pytest.approx(round(r["solve_ms"]),
+                                                                      abs=1e-6)
+
+
+def test_the_guidance_re_plans_every_replan_period() -> None:
+    """Guided, 3 s at replan_period = 1 s: the routes are planned at the reset and at t = 1 and
+    2 s, three plans."""
+    sc = _with(load_scenario("bench-standard"), replan_period=1.0, **UNHURRIED)
+    ctrl = build_mpc_controller(sc, "osqp")
+    _run(sc, ctrl, duration=3.0)
+    assert ctrl.summary()["guidance_time_ms"]["plans"] == 3
+
+
+def test_travel_along_y_is_not_taken_for_a_stall() -> None:
+    """bench-standard turned by 90 degrees (the team travels along +y): the MPC's measured speed
+    is that of the object (u_x, u_y), so nothing is taken for a stall."""
+    sc = _with(rotate_scenario(load_scenario("bench-standard"), math.pi / 2), **UNHURRIED)
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = _run(sc, ctrl, duration=4.0)
+    assert res.status == "completed" and not ctrl.done
+    assert ctrl.fallbacks["safe_stop"] == 0 and ctrl.safe_stop_reason in (None, "")
+    y = res.u[res.control_steps, 1]
+    assert np.median(y) > 0.5 * np.hypot(*sc.command_velocity())
