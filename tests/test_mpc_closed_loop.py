@@ -142,6 +142,24 @@ def test_failed_solves_fall_back_then_stop_then_recover() -> None:
     assert res.grasp_error.max() <= GRASP_TOL
 
 
+def test_every_recovery_from_a_fallback_is_counted() -> None:
+    """Two separate failed solves (the 5th and 9th calls), each followed by a good one: two
+    fallbacks to the shifted plan, two recoveries."""
+    sc = load_scenario("bench-standard")
+    team = sc.build_team()
+    world = sc.build_world(team)
+    s = sc.strategy.model_copy(update={"guided": False, **UNHURRIED})
+    ctrl = MpcController(team, s, world, sc.command_velocity(), solver="osqp")
+    ctrl.reset(0.0, sc.q0_array())
+    _FailingBackend(ctrl.backend, {6, 10})  # subproblem 1 is the warm-up solve of simulate's reset
+    res = simulate(team, sc.q0_array(), ctrl, 1.5, dt=sc.dt, control_period=sc.control_period,
+                   world=world)
+    modes = [r["mode"] for r in res.info]
+    assert [k for k, m in enumerate(modes) if m != "plan"] == [4, 8]
+    assert ctrl.recoveries == 2 and ctrl.summary()["recoveries"] == 2
+    assert ctrl.failures == {"failed": 2} and ctrl.fallbacks["shifted_plan"] == 2
+
+
 def test_controller_info_and_summary_are_json() -> None:
     sc = load_scenario("bench-standard")
     ctrl = build_mpc_controller(sc, "ipopt")
