@@ -91,12 +91,22 @@ def _cfg(tmp_path: Path, **kw):
     return BatchConfig(**args)
 
 
-def test_each_invocation_is_recorded_with_its_part_arguments_and_times(tmp_path: Path) -> None:
+def test_each_invocation_is_recorded_with_its_part_arguments_and_times(
+        tmp_path: Path, monkeypatch) -> None:
     """begin_invocation / end_invocation: the meta table keeps every invocation (id, the part
     it belongs to, its arguments, whether it extends the batch, its options, start and finish
-    times, runs stored), the current one as "batch", and when the store was made and finished."""
+    times, runs stored), the current one as "batch", and when the store was made (at the first
+    invocation, kept after) and finished. A clock that ticks one second per reading."""
+    import itertools
     import platform
-    from datetime import datetime
+    from datetime import datetime, timedelta, timezone
+
+    import npd_mpc.batch as batch_module
+
+    ticks = itertools.count()
+    t0 = datetime(2026, 1, 1, tzinfo=timezone.utc)
+    monkeypatch.setattr(batch_module, "_now",
+                        lambda: (t0 + timedelta(seconds=next(ticks))).isoformat())
 
     path = tmp_path / "batch.sqlite"
     first, again = _cfg(tmp_path), _cfg(tmp_path, retry_failed=True, workers=1)
@@ -114,7 +124,7 @@ def test_each_invocation_is_recorded_with_its_part_arguments_and_times(tmp_path:
         finished = st.get_meta("finished")
         after, batch_after = st.invocations(), st.get_meta("batch")
     started = [datetime.fromisoformat(inv.pop("started")) for inv in invs]
-    assert started == sorted(started)
+    assert started[0] < started[1] < started[2]
     assert [{k: v for k, v in i.items() if k not in ("finished",)} for i in invs] == [
         {"id": 1, "part": 1, "args": first.identity(), "extend": False, "retry_failed": False,
          "workers": 2, "scheduler": None, "ran": 2},
@@ -125,7 +135,7 @@ def test_each_invocation_is_recorded_with_its_part_arguments_and_times(tmp_path:
     ]
     assert batch["id"] == 3 and batch["args"] == more.identity() and batch["extend"] is True
     assert datetime.fromisoformat(created) == started[0]  # made at the first invocation only
-    assert invs[0]["finished"] <= finished and datetime.fromisoformat(finished) >= started[2]
+    assert invs[0]["finished"] < finished and datetime.fromisoformat(finished) > started[2]
     assert after[2]["ran"] == 2 and after[2]["finished"] == finished
     assert batch_after == after[2]
     assert "numpy" in versions

@@ -15,6 +15,7 @@ import pytest
 import npd_mpc.mpc.controller as controller_module
 from npd_mpc.mpc import build_mpc_controller
 from npd_mpc.mpc.backend import OK_STATUSES, Subsolution
+from npd_mpc.mpc.controller import MpcController
 from npd_mpc.mpc.osqp_ import OsqpBackend
 from npd_mpc.mpc.problem import MpcProblem
 from npd_mpc.scenario import Scenario, load_scenario, rotate_scenario
@@ -75,11 +76,18 @@ STOP = (r"path blocked: less than {pct}% of the commanded progress possible for 
         r"t = (\d+\.\d\d) s \(status (\w+), predicted min clearance ([-\w.]+) m{tail}\)")
 
 
-def test_a_blocked_path_is_one_recorded_stop_after_the_stall_time() -> None:
-    """The wall (no route round it within reach: one candidate): the run ends with one safe stop,
-    ``stall_time`` after the path was first found blocked, recorded in the last step's info
-    with the reason that names the progress threshold and that no route is within reach."""
-    sc = _with(load_scenario("wall"), blocked_progress=0.6, **UNHURRIED)
+@pytest.mark.parametrize("goal", [None, [8.0, 0.0]])
+def test_a_blocked_path_is_one_recorded_stop_after_the_stall_time(goal) -> None:
+    """The wall (no route round it within reach: one candidate), with the velocity command or a
+    goal behind the wall: the run ends with one safe stop, ``stall_time`` after the path was
+    first found blocked (not at the first slow step), recorded in the last step's info with the
+    reason that names the progress threshold and that no route is within reach."""
+    sc = load_scenario("wall")
+    if goal is not None:
+        data = sc.model_dump(mode="json", exclude_none=True)
+        data["command"] = {"velocity": data["command"]["velocity"], "goal": goal}
+        sc = Scenario.model_validate(data)
+    sc = _with(sc, blocked_progress=0.6, **UNHURRIED)
     s = sc.strategy
     ctrl = build_mpc_controller(sc, "osqp")
     res = _run(sc, ctrl)
@@ -164,9 +172,14 @@ def test_the_free_candidate_is_given_the_applied_input_the_target_and_its_direct
     """Plain MPC with two waypoints at a right angle: every solve's reference is built from the
     input applied at the previous call (the rate penalty's u_prev), the waypoint being
     approached, and a heading pointing at it whenever it is more than 0.5 m away."""
-    base = load_scenario("bench-standard").model_dump(mode="json", exclude_none=True)
+    bench = load_scenario("bench-standard")
+    probe = build_mpc_controller(bench, "osqp")
+    probe.reset(0.0, bench.q0_array())
+    x0, y0 = (float(v) for v in probe.model.z_from_q(bench.q0_array())[:2])
+    base = bench.model_dump(mode="json", exclude_none=True)
     base["obstacles"] = []
-    base["command"] = {"velocity": [0.7, 0.0], "waypoints": [[0.0, 0.0], [0.0, 2.0]]}
+    base["command"] = {"velocity": [0.7, 0.0],
+                       "waypoints": [[x0 + 1.5, y0], [x0 + 1.5, y0 + 1.5]]}
     sc = _with(Scenario.model_validate(base), guided=False, **UNHURRIED)
     seen: list[tuple[np.ndarray, Any, Any, Any]] = []
     orig = MpcProblem.reference
@@ -193,6 +206,7 @@ def test_the_free_candidate_is_given_the_applied_input_the_target_and_its_direct
         if np.hypot(*d) > 0.5:
             assert heading == pytest.approx(math.atan2(d[1], d[0]), abs=1e-12), k
     assert reached_second
+    assert np.hypot(*(calls[0][2] - wps[0])) < 1e-12  # the first waypoint is approached first
 
 
 def test_a_controller_called_before_reset_resets_at_that_call() -> None:
@@ -213,7 +227,7 @@ def test_the_step_time_is_the_controller_clock_in_ms(monkeypatch) -> None:
     """``solve_ms`` is 1000 x the controller's clock difference over the step: with a clock
     that ticks 1 ms per reading, a whole number of ms."""
     class Clock:
-        now = 100.0
+        now = 100.0004  # [s] not a whole number of ms: only a difference of readings is
 
         @classmethod
         def perf_counter(cls) -> float:
@@ -238,12 +252,41 @@ def test_the_guidance_re_plans_every_replan_period() -> None:
 
 
 def test_travel_along_y_is_not_taken_for_a_stall() -> None:
-    """bench-standard turned by 90 degrees (the team travels along +y): the MPC's measured speed
-    is that of the object (u_x, u_y), so nothing is taken for a stall."""
-    sc = _with(rotate_scenario(load_scenario("bench-standard"), math.pi / 2), **UNHURRIED)
+    """bench-standard without obstacles, turned by 90 degrees (the team travels along +y): the
+    MPC's measured speed is that of the object (u_x, u_y), so nothing is taken for a stall."""
+    data = load_scenario("bench-standard").model_dump(mode="json", exclude_none=True)
+    data["obstacles"] = []  # nothing to avoid: the robots' mode inputs u^r stay near zero
+    sc = _with(rotate_scenario(Scenario.model_validate(data), math.pi / 2), **UNHURRIED)
     ctrl = build_mpc_controller(sc, "osqp")
     res = _run(sc, ctrl, duration=4.0)
     assert res.status == "completed" and not ctrl.done
     assert ctrl.fallbacks["safe_stop"] == 0 and ctrl.safe_stop_reason in (None, "")
     y = res.u[res.control_steps, 1]
     assert np.median(y) > 0.5 * np.hypot(*sc.command_velocity())
+
+
+def test_a_step_records_the_plan_it_applies_also_when_it_switches(monkeypatch) -> None:
+    """bench-standard, guided: from call 8 on the active route's solves are declared unusable,
+    so the controller switches. At every planning step the recorded solve (route, predicted
+    clearance, cost) is the one of the applied plan, the switching step included."""
+    orig = MpcController._solve
+    victim: dict[str, str] = {}
+    calls = {"n": 0}
+
+    def unusable(self, c, z, t, target):
+        orig(self, c, z, t, target)
+        if calls["n"] >= 8 and self.active is not None:
+            victim.setdefault("label", self.active.label)
+            if c.label == victim["label"]:
+                c.usable, c.score = False, math.inf
+
+    monkeypatch.setattr(MpcController, "_solve", unusable)
+    sc = _with(load_scenario("bench-standard"), **UNHURRIED)
+    rec = _Recorder(build_mpc_controller(sc, "osqp"), before=lambda k: calls.update(n=k))
+    res = _run(sc, rec, duration=2.0)
+    routes = [r["route"] for r in res.info]
+    assert victim and routes[7] == victim["label"] and routes[8] != victim["label"]
+    for r, p in zip(res.info, rec.predictions):
+        if r["mode"] == "plan":
+            assert r["route"] == p.route
+            assert r["min_predicted_clearance"] == pytest.approx(p.min_clearance, abs=1e-12)
