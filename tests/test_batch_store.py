@@ -123,6 +123,10 @@ def test_each_invocation_is_recorded_with_its_part_arguments_and_times(
         st.end_invocation(3, ran=2)
         finished = st.get_meta("finished")
         after, batch_after = st.invocations(), st.get_meta("batch")
+        # the extension resumed with the same arguments: part 3 again, and no new extension
+        assert st.begin_invocation(more) == 4
+        resumed = st.invocations()[3]
+    assert (resumed["part"], resumed["extend"]) == (3, False)
     started = [datetime.fromisoformat(inv.pop("started")) for inv in invs]
     assert started[0] < started[1] < started[2]
     assert [{k: v for k, v in i.items() if k not in ("finished",)} for i in invs] == [

@@ -151,11 +151,18 @@ def test_when_the_active_route_fails_every_other_is_tried_then_the_stop_is_recor
     assert info[-1]["safe_stop_reason"] == ctrl.safe_stop_reason
 
 
-def test_a_single_candidate_failing_from_the_start_stops_without_a_route(monkeypatch) -> None:
+@pytest.mark.parametrize("goal", [False, True])
+def test_a_single_candidate_failing_from_the_start_stops_without_a_route(monkeypatch,
+                                                                          goal: bool) -> None:
     """Plain MPC (one candidate), every solve fails from the first: no plan to follow, so every
     step is a safe stop with zero input, no route is active, and the stop is recorded after
-    ``stall_time``."""
-    sc = _with(load_scenario("bench-standard"), guided=False, stall_time=0.3, **UNHURRIED)
+    ``stall_time`` — also with a goal far away (standing still is not arriving)."""
+    sc = load_scenario("bench-standard")
+    if goal:
+        data = sc.model_dump(mode="json", exclude_none=True)
+        data["command"] = {"velocity": data["command"]["velocity"], "goal": [20.0, 0.0]}
+        sc = Scenario.model_validate(data)
+    sc = _with(sc, guided=False, stall_time=0.3, **UNHURRIED)
     _fail_when(monkeypatch, {"on": True})
     ctrl = build_mpc_controller(sc, "osqp")
     res = _run(sc, ctrl, duration=1.0)
@@ -256,7 +263,8 @@ def test_travel_along_y_is_not_taken_for_a_stall() -> None:
     MPC's measured speed is that of the object (u_x, u_y), so nothing is taken for a stall."""
     data = load_scenario("bench-standard").model_dump(mode="json", exclude_none=True)
     data["obstacles"] = []  # nothing to avoid: the robots' mode inputs u^r stay near zero
-    sc = _with(rotate_scenario(Scenario.model_validate(data), math.pi / 2), **UNHURRIED)
+    sc = _with(rotate_scenario(Scenario.model_validate(data), math.pi / 2), stall_time=1.0,
+               **UNHURRIED)
     ctrl = build_mpc_controller(sc, "osqp")
     res = _run(sc, ctrl, duration=4.0)
     assert res.status == "completed" and not ctrl.done
