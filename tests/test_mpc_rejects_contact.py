@@ -73,13 +73,43 @@ def test_a_plan_that_predicts_contact_is_never_applied() -> None:
     # plan, "slack" for a plan predicting more clearance slack than max_violation, else
     # "blocked" (a usable plan that makes too little progress); a stop of a blocked path that
     # ends the run is no failure
+    causes = _causes(rows, s.max_violation)
+    assert ctrl.failures == causes
+    assert causes.get("slack", 0) == len(rejected)
+
+
+def _causes(rows, max_violation: float) -> dict[str, int]:
     failed = [r for r in rows[:-1] if r["mode"] in ("shifted_plan", "safe_stop")]
     if rows[-1]["mode"] in ("shifted_plan", "safe_stop") and "safe_stop_reason" not in rows[-1]:
         failed.append(rows[-1])
     causes: dict[str, int] = {}
     for r in failed:
         key = r["status"] if r["status"] not in ("solved", "inaccurate") else (
-            "slack" if r["slack"] is not None and r["slack"] > s.max_violation else "blocked")
+            "slack" if r["slack"] is not None and r["slack"] > max_violation else "blocked")
         causes[key] = causes.get(key, 0) + 1
-    assert ctrl.failures == causes
-    assert causes.get("slack", 0) == len(rejected)
+    return causes
+
+
+def test_an_inaccurate_plan_that_predicts_contact_is_refused_for_its_slack(monkeypatch) -> None:
+    """The same run with every solve reported "inaccurate" (usable, looser tolerance): the plans
+    that predict contact are still refused, and counted under their cause, "slack"."""
+    import dataclasses
+
+    from npd_mpc.mpc.osqp_ import OsqpBackend
+
+    orig = OsqpBackend._subproblem
+
+    def inaccurate(self, *args, **kwargs):
+        sub = orig(self, *args, **kwargs)
+        return dataclasses.replace(sub, status="inaccurate") if sub.status == "solved" else sub
+
+    monkeypatch.setattr(OsqpBackend, "_subproblem", inaccurate)
+    sc = _overtaking_wall()
+    team = sc.build_team()
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = simulate(team, sc.q0_array(), ctrl, sc.duration, dt=sc.dt,
+                   control_period=sc.control_period, world=sc.build_world(team))
+    rows = res.info
+    assert {r["status"] for r in rows if r["mode"] == "plan"} == {"inaccurate"}
+    assert ctrl.failures == _causes(rows, sc.strategy.max_violation)
+    assert ctrl.failures.get("slack", 0) >= 3 and "inaccurate" not in ctrl.failures

@@ -298,3 +298,61 @@ def test_a_step_records_the_plan_it_applies_also_when_it_switches(monkeypatch) -
         if r["mode"] == "plan":
             assert r["route"] == p.route
             assert r["min_predicted_clearance"] == pytest.approx(p.min_clearance, abs=1e-12)
+
+
+def test_usable_looking_plans_all_refused_count_as_blocked_and_the_retry_keeps_the_goal(
+        monkeypatch) -> None:
+    """bench-standard, guided, with a goal ahead: from call 8 on every candidate's plan is
+    declared unusable after a solve that succeeded (as a route that makes too little progress
+    is): each such call solves every candidate again, giving the free candidate the goal, and is
+    counted as a "blocked" failure."""
+    orig = MpcController._solve
+    calls = {"n": 0}
+
+    def unusable(self, c, z, t, target):
+        orig(self, c, z, t, target)
+        if calls["n"] >= 8:
+            c.usable, c.score = False, math.inf
+
+    goals: list[Any] = []
+    ref = MpcProblem.reference
+
+    def spy(self, z, velocity, u_prev=None, goal=None, heading=None, *args, **kwargs):
+        goals.append(goal)
+        return ref(self, z, velocity, u_prev, goal, heading, *args, **kwargs)
+
+    monkeypatch.setattr(MpcController, "_solve", unusable)
+    monkeypatch.setattr(MpcProblem, "reference", spy)
+    data = load_scenario("bench-standard").model_dump(mode="json", exclude_none=True)
+    data["command"] = {"velocity": data["command"]["velocity"], "goal": [30.0, 0.0]}
+    sc = _with(Scenario.model_validate(data), max_fallback_steps=2, **UNHURRIED)
+    rec = _Recorder(build_mpc_controller(sc, "osqp"), before=lambda k: calls.update(n=k))
+    res = _run(sc, rec, duration=2.0)
+    ctrl = rec.ctrl
+    failing = res.info[8:]
+    assert failing and all(r["status"] in OK_STATUSES for r in failing)
+    assert [r["candidates_solved"] for r in failing] == rec.candidates[8:]
+    assert ctrl.failures == {"blocked": len(failing)}
+    assert goals and all(g is not None for g in goals)  # the free candidate was solved, with it
+
+
+def test_an_alternative_better_by_less_than_the_switch_margin_does_not_take_over(
+        monkeypatch) -> None:
+    """bench-standard, guided: every alternative compared with the active route is made to
+    arrive 0.5 x switch_margin earlier than it — not enough to switch (hysteresis), so the
+    route applied never changes."""
+    orig = MpcController._solve
+
+    def slightly_better(self, c, z, t, target):
+        orig(self, c, z, t, target)
+        act = self.active
+        if act is not None and c is not act and c.kind != "free" and c.usable and act.usable:
+            c.score = act.score - 0.5 * self.settings.switch_margin
+
+    monkeypatch.setattr(MpcController, "_solve", slightly_better)
+    sc = _with(load_scenario("bench-standard"), **UNHURRIED)
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = _run(sc, ctrl, duration=3.0)
+    assert any(r["candidates_solved"] >= 2 for r in res.info)  # alternatives were compared
+    assert len({r["route"] for r in res.info}) == 1
+    assert ctrl.summary()["mpc_route"]["switches"] == []
