@@ -324,11 +324,12 @@ def test_usable_looking_plans_all_refused_count_as_blocked_and_the_retry_keeps_t
     monkeypatch.setattr(MpcController, "_solve", unusable)
     monkeypatch.setattr(MpcProblem, "reference", spy)
     data = load_scenario("bench-standard").model_dump(mode="json", exclude_none=True)
-    data["command"] = {"velocity": data["command"]["velocity"], "goal": [30.0, 0.0]}
+    data["command"] = {"velocity": data["command"]["velocity"], "goal": [8.0, 0.0]}
     sc = _with(Scenario.model_validate(data), max_fallback_steps=2, **UNHURRIED)
     rec = _Recorder(build_mpc_controller(sc, "osqp"), before=lambda k: calls.update(n=k))
     res = _run(sc, rec, duration=2.0)
     ctrl = rec.ctrl
+    assert {c.kind for c in ctrl.candidates} >= {"free", "detour"}
     failing = res.info[8:]
     assert failing and all(r["status"] in OK_STATUSES for r in failing)
     assert [r["candidates_solved"] for r in failing] == rec.candidates[8:]
@@ -356,3 +357,30 @@ def test_an_alternative_better_by_less_than_the_switch_margin_does_not_take_over
     assert any(r["candidates_solved"] >= 2 for r in res.info)  # alternatives were compared
     assert len({r["route"] for r in res.info}) == 1
     assert ctrl.summary()["mpc_route"]["switches"] == []
+
+
+def test_with_no_usable_plan_the_stall_check_reads_the_active_routes_speed(monkeypatch) -> None:
+    """bench-standard, guided: the first candidate's route is made unusable from call 6 (the
+    controller switches to another), every route from call 10; the first candidate's reference
+    is made to stand still. With no usable plan the stall check reads the commanded speed of the
+    active route, which moves: the team stands, and the stop is recorded after stall_time."""
+    orig = MpcController._solve
+    calls = {"n": 0}
+
+    def patched(self, c, z, t, target):
+        orig(self, c, z, t, target)
+        first = self.candidates[0]
+        if calls["n"] >= 10 or (calls["n"] >= 6 and c is first):
+            c.usable, c.score = False, math.inf
+        if c is first and c is not self.active and c.ref is not None:
+            c.ref.v_ref = np.zeros_like(c.ref.v_ref)
+
+    monkeypatch.setattr(MpcController, "_solve", patched)
+    sc = _with(load_scenario("bench-standard"), max_fallback_steps=2, stall_time=0.3,
+               **UNHURRIED)
+    rec = _Recorder(build_mpc_controller(sc, "osqp"), before=lambda k: calls.update(n=k))
+    res = _run(sc, rec, duration=3.0)
+    ctrl = rec.ctrl
+    assert res.info[5]["route"] == ctrl.candidates[0].label != res.info[9]["route"]
+    assert ctrl.active is not ctrl.candidates[0]
+    assert res.status == "stopped" and ctrl.safe_stop_reason.startswith("path blocked")
