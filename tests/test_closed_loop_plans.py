@@ -238,17 +238,22 @@ def test_the_closed_loop_check_runs_from_the_start_time() -> None:
 GO_ROUND = r"; go round as a whole \(strategy 'offset' or 'potential'\)"
 
 
+def _swinging_refusal(rigid_margin: float, margin: float) -> str:
+    """hold_in_closed_loop's refusal of _swinging's rigid plan swept with ``rigid_margin``."""
+    sc = _swinging()
+    team, world = sc.build_team(), sc.build_world()
+    args = (team, sc.q0_array(), world, sc.command_velocity(), sc.duration)
+    rigid = plan_reconfiguration(*args, margin=rigid_margin, closed_loop=False)
+    with pytest.raises(InfeasibleError) as err:
+        hold_in_closed_loop(*args, rigid, margin=margin)
+    return str(err.value)
+
+
 def test_a_re_plan_the_sweep_cannot_find_ends_the_search_and_is_said() -> None:
     """_swinging with a 0.23 m margin: the rigid plan and the one raised by 0.01 m fail in
     closed loop (the swinging platform comes to 0.166 m of its neighbour), at +0.02 m robot 2
     must move and no target clears: the refusal says both, and the way out once."""
-    sc = _swinging()
-    team, world = sc.build_team(), sc.build_world()
-    args = (team, sc.q0_array(), world, sc.command_velocity(), sc.duration)
-    rigid = plan_reconfiguration(*args, margin=0.23, closed_loop=False)
-    with pytest.raises(InfeasibleError) as err:
-        hold_in_closed_loop(*args, rigid, margin=0.23)
-    text = str(err.value)
+    text = _swinging_refusal(rigid_margin=0.23, margin=0.23)
     m = re.fullmatch(
         r"the reconfiguration the rigid sweep admits \(no robot moving\) does not keep the margin "
         r"0\.23 m in closed loop: robot 2's platform to robot 3's platform comes to (0\.\d{4}) m "
@@ -263,16 +268,11 @@ def test_a_re_plan_the_sweep_cannot_find_ends_the_search_and_is_said() -> None:
 def test_a_plan_swept_with_the_largest_raise_is_refused_without_re_plans() -> None:
     """A rigid plan swept with margin + 0.08 m (the largest raise) that fails in closed loop:
     nothing more is tried, and the refusal says no raise."""
-    sc = _swinging()
-    team, world = sc.build_team(), sc.build_world()
-    args = (team, sc.q0_array(), world, sc.command_velocity(), sc.duration)
-    rigid = plan_reconfiguration(*args, margin=0.13, closed_loop=False)
-    with pytest.raises(InfeasibleError) as err:
-        hold_in_closed_loop(*args, rigid, margin=0.05)
+    text = _swinging_refusal(rigid_margin=0.13, margin=0.05)
     assert re.fullmatch(
         r"the reconfiguration the rigid sweep admits \(no robot moving\) does not keep the margin "
         r"0\.05 m in closed loop: robot 2's platform to obstacle 1 comes to 0\.0\d{3} m at "
-        r"t = \d+\.\d\d s" + GO_ROUND, str(err.value)), str(err.value)
+        r"t = \d+\.\d\d s" + GO_ROUND, text), text
 
 
 def test_a_singular_start_fails_every_plan_without_a_clearance() -> None:
