@@ -362,8 +362,9 @@ def test_an_alternative_better_by_less_than_the_switch_margin_does_not_take_over
 def test_with_no_usable_plan_the_stall_check_reads_the_active_routes_speed(monkeypatch) -> None:
     """bench-standard, guided: the first candidate's route is made unusable from call 6 (the
     controller switches to another), every route from call 10; the first candidate's reference
-    is made to stand still. With no usable plan the stall check reads the commanded speed of the
-    active route, which moves: the team stands, and the stop is recorded after stall_time."""
+    is made to stand still, the others from their stage 1 on. With no usable plan the stall check
+    reads the commanded speed of the active route at stage 0, which moves: the team stands, and
+    the stop is recorded after stall_time."""
     orig = MpcController._solve
     calls = {"n": 0}
 
@@ -374,6 +375,8 @@ def test_with_no_usable_plan_the_stall_check_reads_the_active_routes_speed(monke
             c.usable, c.score = False, math.inf
         if c is first and c is not self.active and c.ref is not None:
             c.ref.v_ref = np.zeros_like(c.ref.v_ref)
+        elif calls["n"] >= 10 and c.ref is not None:  # only stage 0's commanded speed is read
+            c.ref.v_ref[1:] = 0.0
 
     monkeypatch.setattr(MpcController, "_solve", patched)
     sc = _with(load_scenario("bench-standard"), max_fallback_steps=2, stall_time=0.3,
