@@ -143,17 +143,17 @@ def test_a_route_that_stops_working_hands_over_to_another(monkeypatch) -> None:
 
     from npd_mpc.mpc.controller import MpcController
 
-    orig = MpcController._solve
+    orig = MpcController._solve_phases
     victim: dict[str, str] = {}
 
-    def failing(self, c, z, t, target):  # type: ignore[no-untyped-def]
-        orig(self, c, z, t, target)
+    def failing(self, c, z, t, target, phased=True):  # type: ignore[no-untyped-def]
+        yield from orig(self, c, z, t, target, phased)
         if t >= 1.0 - 1e-9 and self.active is not None:
             victim.setdefault("label", self.active.label)
             if c.label == victim["label"]:
                 c.usable, c.score = False, math.inf
 
-    monkeypatch.setattr(MpcController, "_solve", failing)
+    monkeypatch.setattr(MpcController, "_solve_phases", failing)
     m = run_scenario(_thesis_with([_tall_cylinder(7.0, -0.2, 1.0)]), figures=False).metrics
     _check(m)
     first = m["mpc_route"]["switches"][0]

@@ -346,3 +346,53 @@ def test_qp_linearised_clearance_is_first_order(bench) -> None:
     active = rows.active.ravel()
     assert np.allclose((lhs - qp.l[rc])[active], (rows.distance.ravel() - s.margin)[active],
                        atol=1e-10)
+
+
+@pytest.mark.parametrize("case", ["bench", "four"])
+def test_the_compiled_assembly_equals_the_numpy_one(case: str) -> None:
+    """MpcProblem.qp assembles the constraint values and bounds in one CasADi function;
+    MpcProblem.qp_bounds does the same operations in numpy. Same operations in the same order:
+    the values must be equal, not close (three robots, and four with unequal links travelling
+    diagonally; clearance rows with midpoints, some inactive; a linearisation point outside
+    the joint limits and a start inside the X band)."""
+    if case == "bench":
+        team, q0 = Team([(1.0, 0.8)] * 3), Q0
+    else:
+        team, q0 = _team4()
+    model, z0 = ReducedModel.from_q(team, q0)
+    world = _world(team)
+    s = MpcSettings(horizon=6, step=0.1, pairs_per_stage=5, midpoints=True,
+                    beta_limits=(-1.0, 1.0))
+    pr = MpcProblem(model, s)
+    cm = ClearanceModel(world, model, s.pairs_per_stage, 3.0, midpoints=True)
+    rng = np.random.default_rng(8)
+    for seed in range(3):
+        zbar, ubar = _guess(pr, z0, seed)
+        zbar[2:, 4] -= 0.3 * seed  # beta below its limit at some stages
+        rows = cm.rows(zbar, 0.1 * np.arange(1, pr.horizon + 1))
+        rows.active &= rng.random(rows.active.shape) < 0.8
+        assert rows.active.any() and not rows.active.all()
+        ref = pr.reference(z0, [0.6, 0.4])
+        if seed == 2:
+            ref.x_sign, ref.x_lower = -np.ones(pr.n), np.full(pr.n, 0.2)
+        qp = pr.qp(z0, zbar, ubar, ref, rows, backoff=1e-3)
+        a, lo, hi = pr.qp_bounds(z0, zbar, ubar, ref, rows, backoff=1e-3)
+        assert np.array_equal(qp.A.data, a)
+        assert np.array_equal(qp.l, lo) and np.array_equal(qp.u, hi)
+
+
+def test_rows_that_do_not_fit_the_pattern_are_refused(bench) -> None:
+    """Only the midpoint slots (the last K of a block) may mix z_k in (theta > 0): the QP's
+    pattern has no z_k entries for the others."""
+    _, model, z0, s, pr = bench
+    zbar, ubar = _guess(pr, z0)
+    ref = pr.reference(z0, [1.0, 0.0])
+    theta = pr.row_theta.copy()
+    theta[0] = 0.5
+    bad = ClearanceRows.empty(pr.horizon, pr.layout.k_pairs, model.n_z, theta)
+    with pytest.raises(ValueError, match="midpoint rows"):
+        pr.qp(z0, zbar, ubar, ref, bad)
+    with pytest.raises(ValueError, match="midpoint rows"):
+        pr.qp_bounds(z0, zbar, ubar, ref, bad)
+    ok = ClearanceRows.empty(pr.horizon, pr.layout.k_pairs, model.n_z, pr.row_theta)
+    assert pr.qp(z0, zbar, ubar, ref, ok).A.nnz == pr.A_pattern.nnz

@@ -277,18 +277,18 @@ def test_a_step_records_the_plan_it_applies_also_when_it_switches(monkeypatch) -
     """bench-standard, guided: from call 8 on the active route's solves are declared unusable,
     so the controller switches. At every planning step the recorded solve (route, predicted
     clearance, cost) is the one of the applied plan, the switching step included."""
-    orig = MpcController._solve
+    orig = MpcController._solve_phases
     victim: dict[str, str] = {}
     calls = {"n": 0}
 
-    def unusable(self, c, z, t, target):
-        orig(self, c, z, t, target)
+    def unusable(self, c, z, t, target, phased=True):
+        yield from orig(self, c, z, t, target, phased)
         if calls["n"] >= 8 and self.active is not None:
             victim.setdefault("label", self.active.label)
             if c.label == victim["label"]:
                 c.usable, c.score = False, math.inf
 
-    monkeypatch.setattr(MpcController, "_solve", unusable)
+    monkeypatch.setattr(MpcController, "_solve_phases", unusable)
     sc = _with(load_scenario("bench-standard"), **UNHURRIED)
     rec = _Recorder(build_mpc_controller(sc, "osqp"), before=lambda k: calls.update(n=k))
     res = _run(sc, rec, duration=2.0)
@@ -306,11 +306,11 @@ def test_usable_looking_plans_all_refused_count_as_blocked_and_the_retry_keeps_t
     declared unusable after a solve that succeeded (as a route that makes too little progress
     is): each such call solves every candidate again, giving the free candidate the goal, and is
     counted as a "blocked" failure."""
-    orig = MpcController._solve
+    orig = MpcController._solve_phases
     calls = {"n": 0}
 
-    def unusable(self, c, z, t, target):
-        orig(self, c, z, t, target)
+    def unusable(self, c, z, t, target, phased=True):
+        yield from orig(self, c, z, t, target, phased)
         if calls["n"] >= 8:
             c.usable, c.score = False, math.inf
 
@@ -321,7 +321,7 @@ def test_usable_looking_plans_all_refused_count_as_blocked_and_the_retry_keeps_t
         goals.append(goal)
         return ref(self, z, velocity, u_prev, goal, heading, *args, **kwargs)
 
-    monkeypatch.setattr(MpcController, "_solve", unusable)
+    monkeypatch.setattr(MpcController, "_solve_phases", unusable)
     monkeypatch.setattr(MpcProblem, "reference", spy)
     data = load_scenario("bench-standard").model_dump(mode="json", exclude_none=True)
     data["command"] = {"velocity": data["command"]["velocity"], "goal": [8.0, 0.0]}
@@ -342,15 +342,15 @@ def test_an_alternative_better_by_less_than_the_switch_margin_does_not_take_over
     """bench-standard, guided: every alternative compared with the active route is made to
     arrive 0.5 x switch_margin earlier than it — not enough to switch (hysteresis), so the
     route applied never changes."""
-    orig = MpcController._solve
+    orig = MpcController._solve_phases
 
-    def slightly_better(self, c, z, t, target):
-        orig(self, c, z, t, target)
+    def slightly_better(self, c, z, t, target, phased=True):
+        yield from orig(self, c, z, t, target, phased)
         act = self.active
         if act is not None and c is not act and c.kind != "free" and c.usable and act.usable:
             c.score = act.score - 0.5 * self.settings.switch_margin
 
-    monkeypatch.setattr(MpcController, "_solve", slightly_better)
+    monkeypatch.setattr(MpcController, "_solve_phases", slightly_better)
     sc = _with(load_scenario("bench-standard"), **UNHURRIED)
     ctrl = build_mpc_controller(sc, "osqp")
     res = _run(sc, ctrl, duration=3.0)
@@ -365,11 +365,11 @@ def test_with_no_usable_plan_the_stall_check_reads_the_active_routes_speed(monke
     is made to stand still, the others from their stage 1 on. With no usable plan the stall check
     reads the commanded speed of the active route at stage 0, which moves: the team stands, and
     the stop is recorded after stall_time."""
-    orig = MpcController._solve
+    orig = MpcController._solve_phases
     calls = {"n": 0}
 
-    def patched(self, c, z, t, target):
-        orig(self, c, z, t, target)
+    def patched(self, c, z, t, target, phased=True):
+        yield from orig(self, c, z, t, target, phased)
         first = self.candidates[0]
         if calls["n"] >= 10 or (calls["n"] >= 6 and c is first):
             c.usable, c.score = False, math.inf
@@ -378,7 +378,7 @@ def test_with_no_usable_plan_the_stall_check_reads_the_active_routes_speed(monke
         elif calls["n"] >= 10 and c.ref is not None:  # only stage 0's commanded speed is read
             c.ref.v_ref[1:] = 0.0
 
-    monkeypatch.setattr(MpcController, "_solve", patched)
+    monkeypatch.setattr(MpcController, "_solve_phases", patched)
     sc = _with(load_scenario("bench-standard"), max_fallback_steps=2, stall_time=0.3,
                **UNHURRIED)
     rec = _Recorder(build_mpc_controller(sc, "osqp"), before=lambda k: calls.update(n=k))

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -128,6 +128,21 @@ class Backend(ABC):
     ) -> Subsolution:
         """Solve one subproblem around (zbar, ubar); add 'linearise' / 'solve' times to timing."""
 
+    def _subproblem_phases(
+        self,
+        z0: FloatArray,
+        zbar: FloatArray,
+        ubar: FloatArray,
+        ref: Reference,
+        rows: ClearanceRows,
+        timing: dict[str, float],
+    ) -> Generator[None, None, Subsolution]:
+        """:meth:`_subproblem` in phases (a generator that pauses between them and returns the
+        :class:`Subsolution`); by default one phase. The QP backend pauses between setting the
+        QP up (linearisation, matrix update, factorisation) and its iterations."""
+        return self._subproblem(z0, zbar, ubar, ref, rows, timing)
+        yield  # pragma: no cover - makes this a generator
+
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget warm-start data (a new run)."""
 
@@ -142,10 +157,36 @@ class Backend(ABC):
         tolerance: float = 1e-4,
         callback: Callable[[int, float], None] | None = None,
     ) -> SolveResult:
-        """Solve from state ``z0`` at time ``t0`` [s], starting at the guess (zbar, ubar).
+        """Solve from state ``z0`` at time ``t0`` [s], starting at the guess (zbar, ubar): every
+        phase of :meth:`solve_phases` at once (the arguments are described there)."""
+        gen = self.solve_phases(z0, t0, ref, zbar, ubar, iterations, tolerance, callback,
+                                phased=False)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as done:
+                return done.value  # type: ignore[no-any-return]
+
+    def solve_phases(
+        self,
+        z0: FloatArray,
+        t0: float,
+        ref: Reference,
+        zbar: FloatArray,
+        ubar: FloatArray,
+        iterations: int = 1,
+        tolerance: float = 1e-4,
+        callback: Callable[[int, float], None] | None = None,
+        phased: bool = True,
+    ) -> Generator[None, None, SolveResult]:
+        """Solve from state ``z0`` at time ``t0`` [s], starting at the guess (zbar, ubar), as a
+        generator that pauses after each phase (the clearance rows; then the subproblem's
+        phases) and returns the :class:`SolveResult`: the guided MPC spreads the solves it
+        only compares over several control steps. :meth:`solve` runs every phase at once.
 
         ``zbar`` (H+1, n_z) should start at z0 (a rollout of ``ubar`` is a good guess).
         ``callback(iteration, step)`` is called after each outer iteration (progress display).
+        ``phased=False``: the subproblem in one phase (:meth:`_subproblem`).
         """
         pr = self.problem
         lay = pr.layout
@@ -160,7 +201,11 @@ class Backend(ABC):
             t = time.perf_counter()
             rows = self.clearance.rows(zbar, t0 + pr.stage_times[1:])
             timing["clearance"] += time.perf_counter() - t
-            sub = self._subproblem(z0, zbar, ubar, ref, rows, timing)
+            yield
+            if phased:
+                sub = yield from self._subproblem_phases(z0, zbar, ubar, ref, rows, timing)
+            else:
+                sub = self._subproblem(z0, zbar, ubar, ref, rows, timing)
             total_iter += sub.iterations
             status, detail, violation = sub.status, sub.detail, sub.violation
             if sub.status not in OK_STATUSES or sub.w is None:
@@ -190,8 +235,7 @@ class Backend(ABC):
                 detail=detail,
             )
         zz, uu, ss = lay.split(w_best)
-        pred = rows.predicted(zz)
-        min_pred = float(pred[rows.active].min()) if rows.active.any() else math.inf
+        min_pred = rows.min_predicted(zz)
         labels = sorted({lab for stage in rows.labels for lab in stage})
         return SolveResult(
             status=status,

@@ -52,6 +52,7 @@ class Candidate:
     plan_t: float = 0.0  # when that plan was made [s]
     result: SolveResult | None = None
     ref: Reference | None = None
+    solved_at: float = -math.inf  # the time of the state the last solve started from [s]
     score: float = math.inf
     usable: bool = False
     better_count: int = 0  # consecutive evaluations beating the active one

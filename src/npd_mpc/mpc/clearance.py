@@ -26,6 +26,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from .. import jit
 from ..geometry import compiled
 from ..geometry.arrays import WorldArrays
 from ..reduced import ReducedModel
@@ -445,7 +446,7 @@ class ClearanceModel:
                 d = self._disc_expr(q)
                 outs += [d, ca.jacobian(d, z)]
             stage = ca.Function("clearance_stage", [z], outs)
-            fn = self._maps[key] = NumericFunction(stage.map(h))
+            fn = self._maps[key] = NumericFunction(jit.compiled(stage.map(h)))
         return fn
 
     @cached_property

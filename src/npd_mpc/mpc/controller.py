@@ -19,6 +19,7 @@ from __future__ import annotations
 import copy
 import math
 import time
+from collections.abc import Generator
 from dataclasses import dataclass
 from typing import Any
 
@@ -171,6 +172,8 @@ class MpcController(Controller):
         self.guidance_ms: list[float] = []
         self.prediction: MpcPrediction | None = None
         self._x_sign: FloatArray | None = None
+        self._pending: list[tuple[Candidate, Generator[None, None, None]]] = []
+        self._deferred_why = ""  # why the active candidate was chosen, until its plan applies
         self._now = 0.0
         self._t0 = 0.0
         self._pc = np.zeros(2)
@@ -346,6 +349,14 @@ class MpcController(Controller):
     def _solve(self, c: Candidate, z: FloatArray, t: float, target: FloatArray | None) -> None:
         """Solve candidate ``c`` from (z, t) and score it (the active one with the full
         iteration budget, the others with ``alternative_max_iter``)."""
+        for _ in self._solve_phases(c, z, t, target, phased=False):
+            pass
+
+    def _solve_phases(self, c: Candidate, z: FloatArray, t: float, target: FloatArray | None,
+                      phased: bool = True) -> Generator[None, None, None]:
+        """:meth:`_solve` as a generator that pauses between the backend's phases (the
+        reference, rollout and clearance rows; the QP set up; its iterations): a comparison
+        spread over control steps (:meth:`_compare`). ``phased=False``: one phase."""
         pr, s = self.problem, self.settings
         assert pr is not None
         if hasattr(c.backend, "iteration_cap"):
@@ -363,13 +374,16 @@ class MpcController(Controller):
             if not np.all(np.isfinite(zbar)):
                 raise FloatingPointError("non-finite rollout")
             iters = s.ipopt_outer if self.solver == "ipopt" else s.sqp_iterations
-            res = c.backend.solve(z, t, ref, zbar, ubar, iters, s.tolerance)
+            if phased:
+                res = yield from c.backend.solve_phases(z, t, ref, zbar, ubar, iters, s.tolerance)
+            else:
+                res = c.backend.solve(z, t, ref, zbar, ubar, iters, s.tolerance)
         except Exception as e:  # a failed solve never ends the run
             res = SolveResult(
                 "failed", None, None, 0, 0, math.inf, math.inf, math.inf, math.nan, 0.0, 0.0, 0.0,
                 detail=f"{type(e).__name__}: {e}",
             )
-        c.result, c.ref = res, ref
+        c.result, c.ref, c.solved_at = res, ref, t
         c.evaluations += 1
         ok = res.ok and res.slack <= s.max_violation
         progress = planned_progress(pr, res.u, ref.v_ref) if ok else 0.0  # type: ignore[arg-type]
@@ -377,6 +391,29 @@ class MpcController(Controller):
         if ok:
             c.plan_u, c.plan_z, c.plan_t = res.u, res.z, t
         c.score = self._score(c, res, ref) if c.usable else math.inf
+
+    def _compare(self, due: list[Candidate], solved: list[Candidate], z: FloatArray, t: float,
+                 target: FloatArray | None) -> list[Candidate]:
+        """Advance the comparisons in flight by one phase each (starting the ``due`` ones when
+        none is in flight), so that a comparison adds one phase of work to a control step,
+        not a whole QP; returns the candidates whose comparison finished now. A comparison of
+        a candidate that left the candidates, became the active one or was solved in full
+        this step (``solved``) is dropped."""
+        keep = {id(c) for c in self.candidates if c is not self.active} - {id(c) for c in solved}
+        live = [(c, g) for c, g in self._pending if id(c) in keep]
+        for c, g in self._pending:
+            if id(c) not in keep:
+                g.close()
+        if not live:
+            live = [(c, self._solve_phases(c, z, t, target)) for c in due]
+        finished = []
+        for c, g in live:
+            try:
+                next(g)
+            except StopIteration:
+                finished.append(c)
+        self._pending = [(c, g) for c, g in live if c not in finished]
+        return finished
 
     def _carrot_speed(self, c: Candidate, z: FloatArray) -> float:
         """The speed of the candidate's reference point along its route [m/s]: its route speed,
@@ -404,32 +441,35 @@ class MpcController(Controller):
         rest = max(float(c.route.length) - s_h, 0.0)
         return t_h + rest / max(self.speed, 1e-6) + slack
 
-    def _schedule(self) -> list[Candidate]:
-        """The candidates to solve now: all when none is active (or the active one was not
-        usable last time); else the active one, plus up to ``candidates_per_step - 1`` others
-        that are due, unless the active one is the usable line candidate. An alternative whose
-        last comparison would not have made it a switch (not usable, or not earlier than the
-        active one by ``switch_margin``) waits twice as many solves before the next one (at
-        most ``MAX_BACKOFF``); one that would is compared again at the next solve (the switch
-        needs ``switch_confirm`` wins in a row)."""
+    def _schedule(self) -> tuple[list[Candidate], list[Candidate]]:
+        """(the candidates to solve in full now, the comparisons to start). In full: all when
+        none is active (or the active one was not usable last time), else the active one.
+        Comparisons: up to ``candidates_per_step - 1`` others that are due, unless the active
+        one is the usable line candidate or a comparison is still in flight
+        (:meth:`_compare`). An alternative whose last comparison would not have made it a
+        switch (not usable, or not earlier than the active one by ``switch_margin``) waits
+        twice as many solves before the next one (at most ``MAX_BACKOFF``); one that would is
+        compared again as soon as possible (the switch needs ``switch_confirm`` wins in a
+        row)."""
         act = self.active
         if act is None or act not in self.candidates or not act.usable:
-            return list(self.candidates)
-        out = [act]
+            return list(self.candidates), []
         if act.kind == "line" or self.settings.candidates_per_step < 2:
-            return out
+            return [act], []
         others = [c for c in self.candidates if c is not act and c.kind != "free"
                   and self._near(c)]
         for c in others:
             c.wait -= 1
         due = [c for c in others if c.wait <= 0]
+        out: list[Candidate] = []
+        if any(c in self.candidates and c is not act for c, _ in self._pending):
+            return [act], out
         for _ in range(self.settings.candidates_per_step - 1):
             if not due:
                 break
             self._turn = (self._turn + 1) % len(due)
-            c = due.pop(self._turn)
-            out.append(c)
-        return out
+            out.append(due.pop(self._turn))
+        return [act], out
 
     def _back_off(self, evaluated: list[Candidate]) -> None:
         """After a step's comparisons: set when each compared alternative is due again."""
@@ -491,31 +531,45 @@ class MpcController(Controller):
             d = target - z[:2]
             if np.hypot(*d) > 0.5:  # far enough for a stable travel direction [m]
                 self._heading = float(np.arctan2(d[1], d[0]))
-        evaluated = self._schedule()
-        for c in evaluated:
+        full, due = self._schedule()
+        for c in full:
             self._solve(c, z, t, target)
+        finished = self._compare(due, full, z, t, target)
+        # (a comparison competes only with an active candidate usable now: when that fails,
+        # every other candidate is solved afresh below)
+        evaluated = full + finished if any(c.usable for c in full) else list(full)
         chosen, why = Chooser(s.switch_margin, s.switch_confirm).choose(
             self.active, evaluated, self.candidates)
-        if chosen is None and len(evaluated) < len(self.candidates):
-            rest = [c for c in self.candidates if c not in evaluated]
+        if chosen is None and len(full) < len(self.candidates):
+            rest = [c for c in self.candidates if c not in full]
+            self._compare([], self.candidates, z, t, target)  # drop the comparisons in flight
             for c in rest:  # the active one failed: try every other candidate now
                 self._solve(c, z, t, target)
-            evaluated += rest
+            evaluated = full + rest
             chosen, why = Chooser(s.switch_margin, s.switch_confirm).choose(
                 self.active, evaluated, self.candidates)
-        res = (chosen or self.active or self.candidates[0]).result
+        # a comparison that finished now started from an earlier state: a switch to it applies
+        # the active candidate's plan (solved now) once; the next solve solves it in full
+        applied = chosen
+        if (chosen is not None and chosen.solved_at < t - 1e-9 and self.active in full
+                and self.active is not None and self.active.usable):
+            applied = self.active
+        res = (applied or self.active or self.candidates[0]).result
         assert res is not None
         mode = "plan"
-        if chosen is not None:
+        if chosen is not None and applied is not None:
             if self._fallback_steps:
                 self.recoveries += 1
             self._fallback_steps = 0
             self.active = chosen
             self._back_off(evaluated)
-            self._plan_u, self._plan_t = chosen.plan_u, t
-            u = chosen.plan_u[0].copy()  # type: ignore[index]
-            self.route_log.apply(chosen.label, t, why)
-            self._set_prediction(chosen, t)
+            self._plan_u, self._plan_t = applied.plan_u, t
+            u = applied.plan_u[0].copy()  # type: ignore[index]
+            # the route log records the plans applied (a deferred switch when it is applied)
+            self.route_log.apply(applied.label, t,
+                                 (why or self._deferred_why) if applied is chosen else "")
+            self._deferred_why = "" if applied is chosen else why
+            self._set_prediction(applied, t)
         else:
             key = res.status if res.status not in ("solved", "inaccurate") else (
                 "slack" if res.ok and res.slack > s.max_violation else "blocked")
@@ -529,14 +583,14 @@ class MpcController(Controller):
                 u = np.zeros(self.team.n_u)
                 self._plan_u = None
             self.fallbacks[mode] += 1
-        ref = (chosen or self.active or self.candidates[0]).ref
+        ref = (applied or self.active or self.candidates[0]).ref
         assert ref is not None
         # blocked path: (almost) no progress planned or made while motion is commanded
         speed = float(np.hypot(u[0], u[1]))
         commanded = float(np.hypot(*ref.v_ref[0]))
         blocked = speed < s.stall_speed
-        if chosen is not None and commanded > 0:
-            blocked = blocked or planned_progress(pr, chosen.plan_u, ref.v_ref) < s.blocked_progress  # type: ignore[arg-type]
+        if applied is not None and commanded > 0:
+            blocked = blocked or planned_progress(pr, applied.plan_u, ref.v_ref) < s.blocked_progress  # type: ignore[arg-type]
         if commanded > s.stall_speed and blocked:
             if self._stall_since is None:
                 self._stall_since = t
@@ -564,8 +618,9 @@ class MpcController(Controller):
         # the whole MPC step (references, rollouts, clearances, linearisation, every candidate's
         # solve, the choice, fallback logic): what a control loop waits for; the guidance
         # layer's re-plans are timed apart (guidance_time_ms)
+        shown = applied or self.active
         info.update({"mode": mode, "solve_ms": 1e3 * (time.perf_counter() - t_call),
-                     "route": self.active.label if self.active is not None else "",
+                     "route": shown.label if shown is not None else "",
                      "candidates_solved": len(evaluated)})
         if mode == "safe_stop" and self.safe_stop_reason:
             info["safe_stop_reason"] = self.safe_stop_reason

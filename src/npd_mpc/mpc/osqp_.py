@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Generator
 
 import numpy as np
 import osqp
@@ -32,6 +33,8 @@ from .problem import ClearanceRows, MpcProblem, QpData, Reference
 from .settings import MpcSettings
 
 __all__ = ["OsqpBackend", "qp_time_limit"]
+
+_OSQP_INFTY = float(getattr(getattr(osqp, "ext_builtin", None), "OSQP_INFTY", 1e30))
 
 _STATUS = {
     "solved": "solved",
@@ -128,19 +131,23 @@ class OsqpBackend(Backend):
             (blocks["rates"].start, h, 4 * pr.n),
             (blocks["clearance"].start, h, lay.k_pairs),
         ]
+        index = {stages: stage_index(m, stages, h) for stages in (h, h + 1)}
         for start, stages, per in segs:
             seg = y[start : start + stages * per].reshape(stages, per)
-            seg[:] = seg[stage_index(m, stages, h)]
+            seg[:] = seg[index[stages]]
 
     # ------------------------------------------------------------------ the QP
     def _load(self, qp: QpData) -> None:
         """Set OSQP up with ``qp``, or update its vectors and matrix values in place when the
         sparsity pattern is the one it was set up with."""
-        p = upper_csc(qp.P)
-        a = qp.A if sp.isspmatrix_csc(qp.A) else qp.A.tocsc()
+        pr = self.problem
+        own = qp.P.indices is pr.P_pattern.indices and qp.A.indices is pr.A_pattern.indices
+        p = qp.P if own else upper_csc(qp.P)  # the problem's own patterns are upper / CSC
+        a = qp.A if own or sp.isspmatrix_csc(qp.A) else qp.A.tocsc()
         pattern = (p.indptr, p.indices, a.indptr, a.indices)
         if self._solver is not None and self._pattern is not None and all(
-            x.shape == y.shape and np.array_equal(x, y) for x, y in zip(pattern, self._pattern)
+            x is y or (x.shape == y.shape and np.array_equal(x, y))
+            for x, y in zip(pattern, self._pattern_of)
         ):
             if self._update(qp.q, qp.l, qp.u, p.data, a.data):
                 return
@@ -150,6 +157,8 @@ class OsqpBackend(Backend):
         self._solver = osqp.OSQP()
         self._solver.setup(p, qp.q, a, qp.l, qp.u, **self.options)
         self._pattern = tuple(np.array(x, copy=True) for x in pattern)
+        # compared by identity first: the problem's own pattern arrays are never changed
+        self._pattern_of = pattern if own else self._pattern
 
     def _update(self, q: FloatArray, lo: FloatArray, hi: FloatArray, px: FloatArray,
                 ax: FloatArray) -> bool:
@@ -162,45 +171,63 @@ class OsqpBackend(Backend):
         if ext is None or not hasattr(ext, "update_data_mat"):
             solver.update(q=q, l=lo, u=hi, Px=px, Ax=ax)
             return True
-        solver.update(q=q, l=lo, u=hi)
+        inf = _OSQP_INFTY
+        ext.update_data_vec(q=q, l=np.maximum(lo, -inf), u=np.minimum(hi, inf))
         flag = ext.update_data_mat(P_x=px, P_i=None, A_x=ax, A_i=None)
         return not flag
+
+    def _run(self) -> tuple[str, int, float, FloatArray | None, FloatArray | None]:
+        """One OSQP solve from the warm start: (status, iterations, primal residual, x, y),
+        read from the extension object where this version of the wrapper has it (the
+        wrapper's ``solve`` copies every info field into a namespace first)."""
+        solver = self._solver
+        assert solver is not None
+        ext = getattr(solver, "_solver", None)
+        if ext is None or not hasattr(ext, "solution") or not hasattr(ext, "info"):
+            res = solver.solve(raise_error=False)
+            info = res.info
+            return str(info.status), int(info.iter), float(info.prim_res), res.x, res.y
+        ext.solve()
+        info = ext.info
+        sol = ext.solution
+        return str(info.status), int(info.iter), float(info.prim_res), sol.x, sol.y
 
     def solve_qp(self, qp: QpData, x0: FloatArray) -> tuple[str, FloatArray | None, int, float, str]:
         """Solve ``qp`` from the primal guess ``x0`` (and the stored duals) within the budget:
         (status, solution or None, iterations, primal residual, detail)."""
-        t_start = time.perf_counter()
         self._load(qp)
+        return self._iterate(qp, x0)
+
+    def _iterate(self, qp: QpData, x0: FloatArray) -> tuple[str, FloatArray | None, int, float, str]:
+        """The iterations of :meth:`solve_qp` on the loaded ``qp``."""
+        t_start = time.perf_counter()
         solver = self._solver
         assert solver is not None
         n_rows = qp.A.shape[0]
         if int(solver.settings.max_iter) != self.iteration_cap:
             solver.update_settings(max_iter=self.iteration_cap)
         solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(n_rows))
-        res = solver.solve(raise_error=False)
-        iters = int(res.info.iter)
+        raw, iters, prim, x, y = self._run()
         left = self.time_limit - (time.perf_counter() - t_start)
-        if (_STATUS.get(str(res.info.status)) != "solved" and self._y is not None
+        if (_STATUS.get(raw) != "solved" and self._y is not None
                 and left > 0.25 * self.time_limit and self.iteration_cap >= self.options["max_iter"]):
             # stale duals or an adapted rho can stall ADMM: retry once from the primal guess
             # alone with the initial rho, within what is left of the budget
             solver.update_settings(rho=self.problem.settings.osqp_rho, time_limit=left)
             solver.warm_start(x=x0, y=np.zeros(n_rows))
-            res = solver.solve(raise_error=False)
+            raw, more, prim, x, y = self._run()
             solver.update_settings(time_limit=self.time_limit)
-            iters += int(res.info.iter)
-        raw = str(res.info.status)
+            iters += more
         status = _STATUS.get(raw)
-        prim = float(res.info.prim_res)
         if status is None:  # maximum iterations / time limit / non-convex
             self.budget_stops += raw in ("maximum iterations reached", "run time limit reached")
             ok = math.isfinite(prim) and prim <= self.accept_residual
             status = "inaccurate" if ok else "failed"
         w = None
-        if status in ("solved", "inaccurate") and res.x is not None and np.all(np.isfinite(res.x)):
-            w = np.asarray(res.x, dtype=float).copy()
+        if status in ("solved", "inaccurate") and x is not None and np.all(np.isfinite(x)):
+            w = np.array(x, dtype=float)
             self._x = w
-            self._y = np.asarray(res.y, dtype=float).copy()
+            self._y = np.array(y, dtype=float)
         elif status in ("solved", "inaccurate"):
             status = "failed"
         if status not in ("solved", "inaccurate"):
@@ -216,6 +243,24 @@ class OsqpBackend(Backend):
         rows: ClearanceRows,
         timing: dict[str, float],
     ) -> Subsolution:
+        gen = self._subproblem_phases(z0, zbar, ubar, ref, rows, timing)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as done:
+                return done.value  # type: ignore[no-any-return]
+
+    def _subproblem_phases(
+        self,
+        z0: FloatArray,
+        zbar: FloatArray,
+        ubar: FloatArray,
+        ref: Reference,
+        rows: ClearanceRows,
+        timing: dict[str, float],
+    ) -> Generator[None, None, Subsolution]:
+        """Two phases: the QP set up in OSQP (linearisation, update, factorisation), then its
+        iterations."""
         pr = self.problem
         t = time.perf_counter()
         # ADMM stops with residuals up to eps_abs: back the clearance rows off by as much
@@ -224,7 +269,11 @@ class OsqpBackend(Backend):
         timing["linearise"] += time.perf_counter() - t
         t = time.perf_counter()
         try:
-            status, w, iters, prim, detail = self.solve_qp(qp, pr.layout.join(zbar, ubar))
+            self._load(qp)
+            timing["solve"] += time.perf_counter() - t
+            yield
+            t = time.perf_counter()
+            status, w, iters, prim, detail = self._iterate(qp, pr.layout.join(zbar, ubar))
         except Exception as e:  # OSQP raises ValueError on non-finite data
             timing["solve"] += time.perf_counter() - t
             self.reset()

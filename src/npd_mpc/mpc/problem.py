@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from numpy.typing import ArrayLike
 
 from ..errors import ConfigurationError
+from ..jit import compiled
 from ..reduced import ReducedModel
 from ..team import FloatArray, NumericFunction, arm_xy
 from .settings import MpcSettings
@@ -184,6 +185,23 @@ class ClearanceRows:
         """Linearised distances (H, R) [m] at states zz (H+1, n_z)."""
         return self.constant(zz) + self.linear_offset(zz)
 
+    def min_predicted(self, zz: FloatArray) -> float:
+        """Smallest linearised distance [m] of the active rows at states zz (H+1, n_z): the
+        minimum of :meth:`predicted` over the active rows (inf if none), computed for those
+        rows only."""
+        k, r = np.nonzero(self.active)
+        if not k.size:
+            return math.inf
+        th = self.theta[r][:, None]
+        g = self.grad[k, r]
+        mixed = th * zz[k] + (1.0 - th) * zz[k + 1]
+        if self.offset is not None:
+            c = self.offset[k, r]
+        else:
+            base = zz if self.point is None else self.point
+            c = self.distance[k, r] - np.einsum("pn,pn->p", g, th * base[k] + (1.0 - th) * base[k + 1])
+        return float(np.min(c + np.einsum("pn,pn->p", g, mixed)))
+
     @property
     def min_distance(self) -> float:
         """Smallest active distance [m] (inf if none)."""
@@ -282,8 +300,14 @@ class MpcProblem:
         self.omega = hs / self.step
         rows = settings.pairs_per_stage * (2 if settings.midpoints else 1)
         self.layout = Layout(model.n_z, model.n_u, self.horizon, rows)
+        #: weight of z_k in each clearance row of a stage interval (0: the stage point z_{k+1},
+        #: 0.5: the midpoint rows, which come last; as :attr:`ClearanceModel.theta`)
+        self.row_theta = np.zeros(rows)
+        if settings.midpoints:
+            self.row_theta[settings.pairs_per_stage :] = 0.5
         self._build_functions()
         self._build_pattern()
+        self._build_assembly()
         self._build_cost()
 
     @property
@@ -343,24 +367,27 @@ class MpcProblem:
         dx = ca.jacobian(x, z)
         self.sp_a, self.sp_b = ja.sparsity(), jb.sparsity()
         self.sp_gz, self.sp_gu, self.sp_dx = gz.sparsity(), gu.sparsity(), dx.sparsity()
-        # each Jacobian's structural nonzeros as one column, in CasADi's nonzero order
+        # each Jacobian's structural nonzeros as one column, in CasADi's nonzero order, and
+        # the affine parts of the linearised rows (dynamics c = F - A z - B u, rates
+        # g - Gz z - Gu u, arm X - dX z), so that one mapped call gives every stage's numbers
         cols = [ca.SX(m.nz[:]) if m.nnz() else ca.SX(0, 1) for m in (ja, jb, gz, gu, dx)]
-        stage_out = ca.vertcat(f_next, cols[0], cols[1], g, cols[2], cols[3])
-        state_out = ca.vertcat(x, cols[4])
-        stage = ca.Function("mpc_stage", [z, u, dt], [stage_out])
-        state = ca.Function("mpc_state", [z], [state_out])
-        self._sizes = [nz, ja.nnz(), jb.nnz(), 4 * self.n, gz.nnz(), gu.nnz()]
-        self._state_sizes = [self.n, dx.nnz()]
+        stage_out = [f_next - ca.mtimes(ja, z) - ca.mtimes(jb, u), cols[0], cols[1],
+                     g - ca.mtimes(gz, z) - ca.mtimes(gu, u), cols[2], cols[3]]
+        state_out = [x - ca.mtimes(dx, z), cols[4]]
+        stage = ca.Function("mpc_stage", [z, u, dt], stage_out)
+        state = ca.Function("mpc_state", [z], state_out)
         self.stage_fn = stage
         self.state_fn = state
-        self._stage_map = NumericFunction(stage.map(h))
-        self._state_map = NumericFunction(state.map(h))
+        self._stage_mapped = compiled(stage.map(h))
+        self._state_mapped = compiled(state.map(h))
+        self._stage_map = NumericFunction(self._stage_mapped)
+        self._state_map = NumericFunction(self._state_mapped)
         zs = ca.MX.sym("z0", nz)
         us = ca.MX.sym("U", nu, h)
         hs = ca.MX.sym("h", 1, h)
         roll = self.model.sym["rk4"].mapaccum("roll", h)
         self._roll = NumericFunction(
-            ca.Function("rollout", [zs, us, hs], [roll(zs, us, hs)]).expand()
+            compiled(ca.Function("rollout", [zs, us, hs], [roll(zs, us, hs)]).expand())
         )
         #: robot of each nonzero of dX/dz (to flip the sign of an arm's X row)
         self._dx_robot = np.asarray(self.sp_dx.get_triplet()[0], dtype=np.int64)
@@ -397,38 +424,117 @@ class MpcProblem:
         pat.add(r_g + ks[:, None] * 4 * n + gzr[None, :], ks[:, None] * nz + gzc[None, :])
         gur, guc = (np.asarray(v) for v in self.sp_gu.get_triplet())
         pat.add(r_g + ks[:, None] * 4 * n + gur[None, :], lay.u0 + ks[:, None] * nu + guc[None, :])
-        # clearance rows (R per stage interval k), dense in z_k and z_{k+1}, plus their slack
+        # clearance rows (R per stage interval k), dense in z_{k+1} and, for the midpoint rows
+        # (theta > 0), in z_k, plus their slack
         r_c = pat.add_rows("clearance", h * kp)
-        rows = r_c + np.arange(h * kp)
-        zcols = np.tile(np.arange(nz), h * kp)
-        pat.add(np.repeat(rows, nz), np.repeat(ks, kp * nz) * nz + zcols)
-        pat.add(np.repeat(rows, nz), (np.repeat(ks, kp * nz) + 1) * nz + zcols)
-        pat.add(rows, lay.s0 + np.arange(h * kp))
+        rows = (r_c + np.arange(h * kp)).reshape(h, kp)
+        mid = self.row_theta > 0
+        zk = np.repeat(rows[:, mid].ravel(), nz)
+        pat.add(zk, (np.repeat(ks, int(mid.sum()) * nz) * nz + np.tile(np.arange(nz), zk.size // nz)))
+        pat.add(np.repeat(rows.ravel(), nz),
+                (np.repeat(ks, kp * nz) + 1) * nz + np.tile(np.arange(nz), h * kp))
+        pat.add(rows.ravel(), lay.s0 + np.arange(h * kp))
         self.A_pattern, self._perm = pat.finish(lay.n_w)
         self.row_blocks = pat.blocks
         self.n_rows = pat.n_rows
+        self._ones_head = np.ones(lay.n_w + h * nz)  # the box rows and z_{k+1} in the dynamics
+        self._ones_tail = np.ones(h * kp)  # the slacks in the clearance rows
+        # the bounds that do not depend on the linearisation point
+        s = self.settings
+        zlim = np.full((2, h + 1, nz), INF)
+        zlim[0] *= -1.0
+        for j, (lo_j, hi_j) in ((3, s.alpha_limits), (4, s.beta_limits)):
+            zlim[0, 1:, j::3][:, :n] = lo_j
+            zlim[1, 1:, j::3][:, :n] = hi_j
+        self._zlim = zlim
+        self._ulim = np.concatenate([[s.u_max, s.u_max], np.full(nu - 2, s.u_internal_max)])
+        self._rate_lim = self.rate_limits()[None, :]
+        self._slack_lo, self._slack_hi = np.zeros(h * kp), np.full(h * kp, INF)
+
+    def _build_assembly(self) -> None:
+        """One CasADi function (vector operations in CasADi's MX machine around the compiled
+        stage functions) from the linearisation point and the clearance rows to the QP's
+        constraint values in CSC order and its bounds: what :meth:`qp` would otherwise assemble
+        in some forty numpy calls. The same operations in the same order as :meth:`_a_values`
+        and the bounds of :meth:`qp_bounds` (checked to be identical in the tests)."""
+        lay, n, s = self.layout, self.n, self.settings
+        h, nz, nu, kp = lay.horizon, lay.n_z, lay.n_u, lay.k_pairs
+        zb = ca.MX.sym("zbar", nz, h + 1)
+        ub = ca.MX.sym("ubar", nu, h)
+        z0 = ca.MX.sym("z0", nz)
+        grad = ca.MX.sym("grad", nz, h * kp)  # column k R + r: row r of stage interval k
+        act = ca.MX.sym("active", 1, h * kp)  # 1 / 0
+        lo_c = ca.MX.sym("lo_c", h * kp)  # the clearance rows' lower bounds where active
+        sign = ca.MX.sym("sign", n)
+        lower = ca.MX.sym("lower", n)
+        theta = ca.MX.sym("theta", 1, kp)
+        steps = ca.DM(self.steps).T
+        c_dyn, a_nz, b_nz, g0, gz_nz, gu_nz = self._stage_mapped(zb[:, :h], ub, steps)
+        x0, dx_nz = self._state_mapped(zb[:, 1:])
+        tr = float(s.trust_region)
+        zlim_lo, zlim_hi = ca.DM(self._zlim[0].T), ca.DM(self._zlim[1].T)
+        zlo = ca.fmax(zb - tr, zlim_lo)
+        zhi = ca.fmax(ca.fmin(zb + tr, zlim_hi), zlo)
+        zlo = ca.horzcat(z0, zlo[:, 1:])
+        zhi = ca.horzcat(z0, zhi[:, 1:])
+        ulim = ca.repmat(ca.DM(self._ulim), 1, h)
+        ulo = ca.fmax(ub - tr, -ulim)
+        uhi = ca.fmax(ca.fmin(ub + tr, ulim), ulo)
+        x_lo = ca.repmat(lower, 1, h) - ca.repmat(sign, 1, h) * x0
+        rlim = ca.repmat(ca.DM(self._rate_lim.ravel()), 1, h)
+        inf_x, inf_c = ca.DM.ones(h * n) * INF, ca.DM.ones(h * kp) * INF
+        lo = ca.vertcat(ca.vec(zlo), ca.vec(ulo), ca.DM(self._slack_lo), ca.vec(c_dyn),
+                        ca.vec(x_lo), ca.vec(-rlim - g0), lo_c)
+        hi = ca.vertcat(ca.vec(zhi), ca.vec(uhi), ca.DM(self._slack_hi), ca.vec(c_dyn),
+                        inf_x, ca.vec(rlim - g0), inf_c)
+        masked = grad * ca.repmat(act, nz, 1)
+        mid_cols = [k * kp + r for k in range(h) for r in range(kp) if self.row_theta[r] > 0]
+        th_all = ca.repmat(theta, 1, h)
+        th_mid = th_all[:, mid_cols]
+        th_next = 1.0 - th_all
+        dx_sign = sign[self._dx_robot.tolist()]
+        vals = ca.vertcat(
+            ca.DM(self._ones_head), -ca.vec(a_nz), -ca.vec(b_nz),
+            ca.vec(dx_nz * ca.repmat(dx_sign, 1, h)), ca.vec(gz_nz), ca.vec(gu_nz),
+            ca.vec(ca.repmat(th_mid, nz, 1) * masked[:, mid_cols]),
+            ca.vec(ca.repmat(th_next, nz, 1) * masked), ca.DM(self._ones_tail),
+        )
+        a_data = vals[self._perm.tolist()]
+        fn = ca.Function("mpc_assembly", [zb, ub, z0, grad, act, lo_c, sign, lower, theta],
+                         [a_data, lo, hi])
+        self._assembly = NumericFunction(fn)
+
+    def _check_theta(self, clear: ClearanceRows) -> np.ndarray:
+        """The midpoint slots (theta > 0 allowed there only), after checking ``clear``."""
+        mid = self.row_theta > 0
+        if clear.theta.shape != self.row_theta.shape or np.any(clear.theta[~mid] != 0.0):
+            raise ValueError(
+                f"clearance rows with theta {clear.theta.tolist()} do not fit this problem's "
+                f"rows (theta may be > 0 only where it is {self.row_theta.tolist()}: the "
+                "midpoint rows, last); build them with the ClearanceModel of the same settings "
+                "(pairs_per_stage, midpoints)"
+            )
+        return mid
 
     def _a_values(
-        self, stage: list[FloatArray], state: list[FloatArray], clear: ClearanceRows,
-        x_sign: FloatArray,
+        self, stage: tuple, state: tuple, clear: ClearanceRows, x_sign: FloatArray,
     ) -> FloatArray:
-        lay = self.layout
         _, a_nz, b_nz, _, gz_nz, gu_nz = stage
         _, dx_nz = state
-        grad = np.where(clear.active[:, :, None], clear.grad, 0.0)
+        mid = self._check_theta(clear)
+        grad = clear.grad * clear.active[:, :, None]
         th = clear.theta[None, :, None]
         vals = np.concatenate(
             [
-                np.ones(lay.n_w),
-                np.ones(lay.horizon * lay.n_z),
+                self._ones_head,
                 -a_nz.T.ravel(),
                 -b_nz.T.ravel(),
                 (dx_nz * x_sign[self._dx_robot][:, None]).T.ravel(),
                 gz_nz.T.ravel(),
                 gu_nz.T.ravel(),
-                (th * grad).ravel(),
+                (th[:, mid] * grad[:, mid]).ravel(),
                 ((1.0 - th) * grad).ravel(),
-                np.ones(lay.horizon * lay.k_pairs),
+                self._ones_tail,
             ]
         )
         return vals[self._perm]
@@ -463,7 +569,14 @@ class MpcProblem:
         #: the Hessian's upper triangle for a plain velocity-tracking reference (no route)
         self.P = self.cost_hessian(default)
         self.P_qp = self.cost_hessian(default, proximal=True)
+        self._p_cols = np.repeat(np.arange(lay.n_w), np.diff(self.P_pattern.indptr))
+        self._p_rows = self.P_pattern.indices.astype(np.int64)
+        self._p_half = np.where(self._p_rows == self._p_cols, 0.5, 1.0)
+        #: the proximal term's share of the QP Hessian's data (pattern :attr:`P_pattern`)
+        self._prox_data = np.concatenate(
+            [prox, np.zeros(rate_i.size + pxy_i.size)])[self._p_perm]
         self._hessian: sp.csc_matrix | None = None
+        self._cost_cache: tuple[Reference, tuple] | None = None
 
     def _state_weights(self) -> FloatArray:
         """Integral weight of each stage point z_1..z_H (that of the stage leading to it), with
@@ -567,24 +680,35 @@ class MpcProblem:
             c += float(np.sum(wt[:, :, None] * post**2))
         return c
 
+    def _cost_terms(self, ref: Reference) -> tuple[sp.csc_matrix, FloatArray]:
+        """(upper-triangular Hessian, linear term) of the cost for ``ref``; kept
+        for the last reference object, which :meth:`qp` and then :meth:`cost` of the same
+        solve ask for (a reference is not changed once it is solved for)."""
+        hit = self._cost_cache
+        if hit is not None and hit[0] is ref:
+            return hit[1]
+        if _has_guidance(ref):
+            terms = (self.cost_hessian(ref), self.q_vector(ref))
+        else:
+            terms = (self.P, self.q_vector(ref))
+        self._cost_cache = (ref, terms)
+        return terms
+
     def cost(self, w: FloatArray, ref: Reference) -> float:
         """Full cost of decision vector ``w``."""
-        p = self.cost_hessian(ref) if _has_guidance(ref) else self.P
-        # 1/2 w'Hw with H = P + P' - diag(P) from the upper triangle P alone
-        quad = float(w @ (p @ w)) - 0.5 * float(np.sum(p.diagonal() * w * w))
-        return quad + float(self.q_vector(ref) @ w) + self.cost_constant(ref)
+        p, q = self._cost_terms(ref)
+        # 1/2 w'Hw with H = P + P' - diag(P) from the upper triangle P alone: the sum over
+        # P's nonzeros of p_ij w_i w_j, the diagonal ones halved
+        quad = float(p.data @ (self._p_half * w[self._p_rows] * w[self._p_cols]))
+        return quad + float(q @ w) + self.cost_constant(ref)
 
     # ------------------------------------------------------------------ the QP
-    def evaluate(self, zz: FloatArray, uu: FloatArray) -> tuple[list, list]:
-        """Stage values and Jacobians at (Z, U): (F, A_nz, B_nz, g, Gz_nz, Gu_nz), (X, dX_nz),
-        each (len, H)."""
-        out = np.asarray(self._stage_map(zz[:-1].T, uu.T, self.steps)).reshape(
-            -1, self.horizon, order="F")
-        st = np.asarray(self._state_map(zz[1:].T)).reshape(-1, self.horizon, order="F")
-        cut = np.cumsum([0] + self._sizes)
-        stage = [out[cut[j] : cut[j + 1]] for j in range(len(self._sizes))]
-        cut2 = np.cumsum([0] + self._state_sizes)
-        state = [st[cut2[j] : cut2[j + 1]] for j in range(len(self._state_sizes))]
+    def evaluate(self, zz: FloatArray, uu: FloatArray) -> tuple[tuple, tuple]:
+        """Stage values and Jacobians at (Z, U): (c, A_nz, B_nz, g0, Gz_nz, Gu_nz) with the
+        dynamics' affine part c = F - A z - B u and the rates' g0 = g - Gz z - Gu u, and
+        (X0, dX_nz) with X0 = X - dX z, each (len, H)."""
+        stage = self._stage_map.call_all(zz[:-1].T, uu.T, self.steps)
+        state = self._state_map.call_all(zz[1:].T)
         return stage, state
 
     def x_bounds(self, z0: ArrayLike, ref: Reference | None = None) -> tuple[FloatArray, FloatArray]:
@@ -612,60 +736,55 @@ class MpcProblem:
         """The QP of one SQP iteration linearised at ``(zbar (H+1, n_z), ubar (H, n_u))``.
 
         ``backoff`` [m] tightens the clearance rows (e.g. by the QP solver's tolerance)."""
-        s, lay, n = self.settings, self.layout, self.n
-        h, nu, kp = lay.horizon, lay.n_u, lay.k_pairs
+        s = self.settings
+        z0 = np.asarray(z0, dtype=float)
+        sign, lower = self.x_bounds(z0, ref)
+        # clearance rows: grad^T zmix + s >= margin - d + grad^T zmix_bar
+        lo_c = np.where(clear.active, s.margin + backoff - clear.constant(zbar), -INF).ravel()
+        h, kp, nz = self.horizon, self.layout.k_pairs, self.layout.n_z
+        self._check_theta(clear)
+        a_data, lo, hi = self._assembly.call_all(
+            zbar.T, ubar.T, z0, clear.grad.reshape(h * kp, nz).T,
+            clear.active.ravel().astype(float), lo_c, sign, lower, clear.theta)
+        a_mat = _with_data(self.A_pattern, a_data)
+        p_cost, q_cost = self._cost_terms(ref)
+        p_mat = _with_data(p_cost, p_cost.data + self._prox_data) if _has_guidance(ref) \
+            else self.P_qp
+        qv = q_cost - self.prox * self.layout.join(zbar, ubar)
+        return QpData(p_mat, qv, a_mat, lo, hi, self.row_blocks)
+
+    def qp_bounds(
+        self, z0: ArrayLike, zbar: FloatArray, ubar: FloatArray, ref: Reference,
+        clear: ClearanceRows, backoff: float = 0.0,
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(constraint values in CSC order, lower and upper bounds) of :meth:`qp`, assembled
+        with numpy: the reference the compiled assembly is tested against."""
+        s = self.settings
         z0 = np.asarray(z0, dtype=float)
         stage, state = self.evaluate(zbar, ubar)
-        f_next, a_nz, b_nz, g, gz_nz, gu_nz = stage
-        xval, dx_nz = state
-        lo = np.full(self.n_rows, -INF)
-        hi = np.full(self.n_rows, INF)
+        c_dyn, _, _, g0, _, _ = stage
+        x0, _ = state
         tr = s.trust_region
-        # boxes
-        zlo = zbar - tr
-        zhi = zbar + tr
-        for i in range(n):
-            a, b = 3 + 3 * i, 4 + 3 * i
-            zlo[1:, a] = np.maximum(zlo[1:, a], s.alpha_limits[0])
-            zhi[1:, a] = np.minimum(zhi[1:, a], s.alpha_limits[1])
-            zlo[1:, b] = np.maximum(zlo[1:, b], s.beta_limits[0])
-            zhi[1:, b] = np.minimum(zhi[1:, b], s.beta_limits[1])
-        zhi = np.maximum(zhi, zlo)  # a linearisation point outside the limits: allow moving back
+        # boxes: the trust region within the joint limits (a linearisation point outside them
+        # may move back), the initial state fixed
+        zlo = np.maximum(zbar - tr, self._zlim[0])
+        zhi = np.maximum(np.minimum(zbar + tr, self._zlim[1]), zlo)
         zlo[0] = zhi[0] = z0
-        ulim = np.concatenate([[s.u_max, s.u_max], np.full(nu - 2, s.u_internal_max)])
-        ulo = np.maximum(ubar - tr, -ulim)
-        uhi = np.minimum(ubar + tr, ulim)
-        uhi = np.maximum(uhi, ulo)
-        box = self.row_blocks["box"]
-        lo[box] = np.concatenate([zlo.ravel(), ulo.ravel(), np.zeros(h * kp)])
-        hi[box] = np.concatenate([zhi.ravel(), uhi.ravel(), np.full(h * kp, INF)])
-        # dynamics: c_k = F(zbar_k, ubar_k) - A zbar_k - B ubar_k
-        a_mats = _batched_matvec(self.sp_a, a_nz, zbar[:-1])
-        b_mats = _batched_matvec(self.sp_b, b_nz, ubar)
-        c = f_next.T - a_mats - b_mats
-        dyn = self.row_blocks["dynamics"]
-        lo[dyn] = hi[dyn] = c.ravel()
-        # s_i X_i >= lower_i (linearised at zbar_{1..H})
+        ulo = np.maximum(ubar - tr, -self._ulim)
+        uhi = np.maximum(np.minimum(ubar + tr, self._ulim), ulo)
+        # dynamics z_{k+1} - A z_k - B u_k = c_k; s_i X_i >= lower_i linearised at zbar_{1..H}
+        dyn = c_dyn.T.ravel()
         sign, lower = self.x_bounds(z0, ref)
-        dxz = _batched_matvec(self.sp_dx, dx_nz, zbar[1:])
-        rx = self.row_blocks["arm_x"]
-        lo[rx] = (lower[None, :] - sign[None, :] * (xval.T - dxz)).ravel()
-        # rate bounds
-        gzz = _batched_matvec(self.sp_gz, gz_nz, zbar[:-1])
-        guu = _batched_matvec(self.sp_gu, gu_nz, ubar)
-        lim = self.rate_limits()[None, :]
-        base = g.T - gzz - guu
-        rg = self.row_blocks["rates"]
-        lo[rg] = (-lim - base).ravel()
-        hi[rg] = (lim - base).ravel()
-        # clearance rows: grad^T zmix + s >= margin - d + grad^T zmix_bar
-        rc = self.row_blocks["clearance"]
-        lo_c = s.margin + backoff - clear.constant(zbar)
-        lo[rc] = np.where(clear.active, lo_c, -INF).ravel()
-        a_mat = _with_data(self.A_pattern, self._a_values(stage, state, clear, sign))
-        p_mat = self.cost_hessian(ref, proximal=True) if _has_guidance(ref) else self.P_qp
-        qv = self.q_vector(ref) - self.prox * self.layout.join(zbar, ubar)
-        return QpData(p_mat, qv, a_mat, lo, hi, self.row_blocks)
+        x_lo = (lower[None, :] - sign[None, :] * x0.T).ravel()
+        # rate bounds -lim <= g0 + Gz z + Gu u <= lim
+        base = g0.T
+        lo_c = np.where(clear.active, s.margin + backoff - clear.constant(zbar), -INF).ravel()
+        n_x, n_c = x_lo.size, lo_c.size
+        lo = np.concatenate([zlo.ravel(), ulo.ravel(), self._slack_lo, dyn, x_lo,
+                             (-self._rate_lim - base).ravel(), lo_c])
+        hi = np.concatenate([zhi.ravel(), uhi.ravel(), self._slack_hi, dyn, np.full(n_x, INF),
+                             (self._rate_lim - base).ravel(), np.full(n_c, INF)])
+        return self._a_values(stage, state, clear, sign), lo, hi
 
     # ------------------------------------------------------------------ references
     def reference(
@@ -717,34 +836,16 @@ class MpcProblem:
 
 
 def _with_data(pattern: sp.csc_matrix, data: FloatArray) -> sp.csc_matrix:
-    """A CSC matrix with ``pattern``'s structure and the values ``data``."""
-    return sp.csc_matrix((data, pattern.indices, pattern.indptr), shape=pattern.shape)
+    """A CSC matrix with ``pattern``'s structure (its very index arrays, which the OSQP backend
+    recognises without comparing them) and the values ``data``."""
+    m = sp.csc_matrix.__new__(sp.csc_matrix)  # no format check: the pattern's own is valid
+    m.__dict__.update(pattern.__dict__)
+    m.data = np.asarray(data, dtype=float)
+    if m.data.shape != pattern.data.shape:
+        raise ValueError(f"{m.data.size} values for a pattern of {pattern.nnz} nonzeros")
+    return m
 
 
 def _has_guidance(ref: Reference) -> bool:
     """True when ``ref`` changes the Hessian (route, posture or goal terms)."""
     return ref.track_weight is not None or ref.posture_weight is not None or ref.goal is not None
-
-
-_SCATTER: dict[tuple, tuple[np.ndarray, FloatArray]] = {}
-
-
-def _scatter(pattern: ca.Sparsity) -> tuple[np.ndarray, FloatArray]:
-    """(column of each nonzero, 0/1 matrix adding each nonzero into its row) of ``pattern``,
-    built once per pattern."""
-    key = (pattern.size1(), pattern.size2(), tuple(pattern.colind()), tuple(pattern.row()))
-    hit = _SCATTER.get(key)
-    if hit is None:
-        if len(_SCATTER) > 256:
-            _SCATTER.clear()
-        rows, cols = (np.asarray(v) for v in pattern.get_triplet())
-        scatter = np.zeros((rows.size, pattern.size1()))
-        scatter[np.arange(rows.size), rows] = 1.0
-        hit = _SCATTER[key] = (cols, scatter)
-    return hit
-
-
-def _batched_matvec(pattern: ca.Sparsity, nz: FloatArray, x: FloatArray) -> FloatArray:
-    """For each stage k: (sparse matrix with nonzeros nz[:, k]) @ x[k]; returns (H, rows)."""
-    cols, scatter = _scatter(pattern)
-    return (nz.T * x[:, cols]) @ scatter

@@ -1,0 +1,182 @@
+"""The guided MPC's comparisons spread over control steps (MpcController._compare).
+
+A candidate solved only for comparison runs in three phases, one per control step: its
+reference, rollout and clearance rows; its QP set up in OSQP (linearisation, matrix update,
+factorisation); its iterations and score. So a step carries the active candidate's whole solve
+plus at most one phase of one comparison, which bounds the step time (issue #11). A switch that
+a comparison wins applies the active candidate's plan (solved in that step) once; the next step
+solves the new route in full and applies it.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+import pytest
+
+from npd_mpc.mpc.clearance import ClearanceModel
+from npd_mpc.mpc.controller import MpcController, build_mpc_controller
+from npd_mpc.mpc.osqp_ import OsqpBackend
+from npd_mpc.scenario import Scenario, load_scenario
+from npd_mpc.simulate import simulate
+
+
+def _scenario(tall: bool = False) -> Scenario:
+    """bench-standard; ``tall``: its obstacle replaced by a tall cylinder on the line (the
+    object must pass it on the left or the right: both detours stay candidates)."""
+    sc = load_scenario("bench-standard")
+    if not tall:
+        return sc
+    data = sc.model_dump(mode="json", exclude_none=True)
+    data["obstacles"] = [{"shape": "cylinder", "center": [4.0, 0.0], "radius": 0.4,
+                          "height": 2.0}]
+    return Scenario.model_validate(data)
+
+
+class _Spy:
+    """Records, per control call, which backend did which phase of work."""
+
+    def __init__(self, monkeypatch, ctrl: MpcController, before=None) -> None:
+        self.ctrl, self.before = ctrl, before
+        self.calls: list[list[tuple[int, str]]] = []
+        self.owner: dict[int, int] = {}  # id(clearance model) -> id(backend)
+        self.times: list[float] = []
+        self.predictions: list[Any] = []
+        self.active: list[str] = []
+        events: list[tuple[int, str]] = []
+        self._events = events
+        rows, load, iterate = ClearanceModel.rows, OsqpBackend._load, OsqpBackend._iterate
+        replan = MpcController._replan
+        quiet = {"on": False}  # a guidance re-plan's warm-up solves are timed apart
+
+        def spy_replan(c, *a, **k):
+            quiet["on"] = True
+            try:
+                return replan(c, *a, **k)
+            finally:
+                quiet["on"] = False
+
+        def note(who: int, what: str) -> None:
+            if not quiet["on"]:
+                events.append((who, what))
+
+        def spy_rows(cm, *a, **k):
+            note(id(cm), "rows")
+            return rows(cm, *a, **k)
+
+        def spy_load(b, *a, **k):
+            note(id(b), "load")
+            return load(b, *a, **k)
+
+        def spy_iterate(b, *a, **k):
+            note(id(b), "iterate")
+            return iterate(b, *a, **k)
+
+        monkeypatch.setattr(MpcController, "_replan", spy_replan)
+
+        monkeypatch.setattr(ClearanceModel, "rows", spy_rows)
+        monkeypatch.setattr(OsqpBackend, "_load", spy_load)
+        monkeypatch.setattr(OsqpBackend, "_iterate", spy_iterate)
+
+    def reset(self, t0, q0) -> None:
+        self.ctrl.reset(t0, q0)
+
+    def __call__(self, t, q):
+        if self.before is not None:
+            self.before(len(self.calls))
+        self._events.clear()
+        u = self.ctrl(t, q)
+        for c in self.ctrl.candidates:
+            self.owner[id(c.backend.clearance)] = id(c.backend)
+        self.calls.append(list(self._events))
+        self.times.append(t)
+        self.predictions.append(self.ctrl.prediction)
+        self.active.append(self.ctrl.active.label if self.ctrl.active is not None else "")
+        return u
+
+    def __getattr__(self, name):
+        return getattr(self.ctrl, name)
+
+    def work(self, k: int) -> dict[int, list[str]]:
+        """Call k's phases per backend."""
+        out: dict[int, list[str]] = defaultdict(list)
+        for who, what in self.calls[k]:
+            out[self.owner.get(who, who)].append(what)
+        return out
+
+
+def _run(sc: Scenario, ctrl, duration: float):
+    team = sc.build_team()
+    world = sc.build_world(team)
+    return simulate(team, sc.q0_array(), ctrl, duration, dt=sc.dt,
+                    control_period=sc.control_period, world=world)
+
+
+@pytest.mark.parametrize("tall", [False, True])
+def test_a_step_carries_one_whole_solve_and_at_most_one_comparison_phase(monkeypatch,
+                                                                          tall) -> None:
+    sc = _scenario(tall)
+    spy = _Spy(monkeypatch, build_mpc_controller(sc, "osqp"))
+    res = _run(sc, spy, 6.0)
+    assert res.status == "completed"
+    whole = ["rows", "load", "iterate"]
+    started: dict[int, int] = {}
+    finished = 0
+    for k, info in enumerate(res.info):
+        work = spy.work(k)
+        full = [b for b, w in work.items() if w == whole]
+        parts = {b: w for b, w in work.items() if w != whole}
+        assert len(parts) <= 1 and all(len(w) == 1 for w in parts.values()), (k, work)
+        if len(full) > 1:  # every candidate solved: the active one was not usable
+            assert info["candidates_solved"] == len(full) and not parts
+        for b, (what,) in parts.items():
+            if what == "rows":
+                started[b] = k
+            elif what == "load":
+                assert started.get(b) == k - 1
+            else:  # the comparison ends two steps after it started, and is counted then
+                assert started.pop(b) == k - 2
+                assert info["candidates_solved"] == len(full) + 1
+                finished += 1
+    assert finished >= 5, finished  # the bench's detours are compared all along
+
+
+def test_a_switch_won_by_a_comparison_applies_at_the_next_solve(monkeypatch) -> None:
+    """A tall cylinder on the line, so that both detours stay candidates. From call 10 the
+    active route's score is made 100 s worse: the next comparisons
+    win, and once ``switch_confirm`` of them have, the controller switches. In that step the
+    old route's plan (solved then) is applied and recorded; the next step solves the new route
+    and applies its fresh plan; the route log records the switch then, with its reason."""
+    orig = MpcController._score
+    state: dict[str, Any] = {"n": 0, "victim": None}
+
+    def score(self, c, res, ref):
+        value = orig(self, c, res, ref)
+        if state["n"] >= 10 and self.active is not None:
+            state["victim"] = state["victim"] or self.active.label
+            if c.label == state["victim"]:
+                value += 100.0
+        return value
+
+    monkeypatch.setattr(MpcController, "_score", score)
+    sc = _scenario(tall=True)
+    ctrl = build_mpc_controller(sc, "osqp")
+    spy = _Spy(monkeypatch, ctrl, before=lambda k: state.update(n=k))
+    res = _run(sc, spy, 4.0)
+    victim = state["victim"]
+    assert victim is not None
+    k = next(i for i, a in enumerate(spy.active) if i >= 10 and a != victim)
+    new = spy.active[k]
+    info, pred = res.info[k], spy.predictions[k]
+    assert info["mode"] == "plan" and info["route"] == victim == pred.route
+    assert math.isclose(pred.t[0], spy.times[k])
+    assert np.array_equal(res.u[res.control_steps[k]], pred.u[0])
+    nxt = res.info[k + 1]
+    assert nxt["route"] == new == spy.predictions[k + 1].route
+    assert math.isclose(spy.predictions[k + 1].t[0], spy.times[k + 1])
+    switch = next(s for s in ctrl.route_log.switches if s["from"] == victim)
+    assert switch["to"] == new and math.isclose(switch["t"], spy.times[k + 1], abs_tol=1e-6)
+    assert "faster by" in switch["why"]
