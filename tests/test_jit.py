@@ -91,7 +91,8 @@ def test_a_second_process_loads_the_cached_library(fresh, monkeypatch) -> None:
     assert float(g([1.0, 2.0, 3.0], np.eye(2))[0][0]) == pytest.approx(
         2.0 * np.sin(1.0) * np.exp(2.0) / 10.0, rel=1e-15)
     # another function (another source) is another library
-    jit.compiled(_function(3.0))
+    with pytest.warns(RuntimeWarning, match="no C compiler"):
+        jit.compiled(_function(3.0))
     assert jit.status()["failed"] == 1 and len(list(fresh.glob("jit_test_*.so"))) == 1
 
 

@@ -21,6 +21,7 @@ from npd_mpc.mpc.problem import MpcProblem, QpData
 from npd_mpc.mpc.qpsolvers_ import check_qp_solver, to_qpsolvers
 from npd_mpc.reduced import ReducedModel
 from npd_mpc.scenario import load_scenario
+from npd_mpc.simulate import simulate
 
 
 def _problem(horizon: int = 6, **settings) -> tuple[MpcProblem, ClearanceModel, np.ndarray]:
@@ -129,6 +130,60 @@ def test_budget_stops_fall_back_or_keep_a_feasible_iterate() -> None:
     be = OsqpBackend(pr, cm)
     status, w, iters, res, detail = be.solve_qp(qp, _kkt(qp, n) + 1e-4)
     assert res <= be.accept_residual and w is not None and status in ("solved", "inaccurate")
+
+
+def test_the_retry_from_cold_duals_shares_the_iteration_cap() -> None:
+    """A solve that fails from the stored duals (here: its first OSQP run is made to report
+    'primal infeasible' after ``used`` iterations) is retried from cold duals with the iterations
+    left of ``iteration_cap``, if at least a quarter of it is left; a backend told not to retry
+    (a comparison) never is. The reported iterations are the sum of both runs."""
+    pr, cm, z0 = _problem(osqp_eps=1e-6)
+    rng = np.random.default_rng(5)
+    n = 14
+    pattern = np.eye(n, dtype=bool) | (rng.uniform(size=(n, n)) < 0.3)
+    qp = _equality_qp(rng, n, 6, pattern | pattern.T)
+    for used, retry, retried in ((30, True, True), (80, True, False), (30, False, False)):
+        be = OsqpBackend(pr, cm)
+        be.iteration_cap, be.retry = 100, retry
+        be.solve_qp(qp, np.zeros(n))  # set up; its duals are stored
+        real, runs = be._run, []
+
+        def run(real=real, runs=runs, be=be, used=used):
+            runs.append(int(be._solver.settings.max_iter))
+            if len(runs) == 1:
+                return "primal infeasible", used, float("inf"), None, None
+            return real()
+
+        be._run = run
+        status, w, iters, res, detail = be.solve_qp(qp, np.zeros(n))
+        if retried:
+            assert runs == [100, 70] and status == "solved" and 30 < iters <= 100
+            np.testing.assert_allclose(w, _kkt(qp, n), atol=1e-4)
+        else:
+            assert runs == [100] and status == "infeasible" and iters == used and w is None
+        assert int(be._solver.settings.max_iter) == 100  # restored for the next solve
+
+
+def test_a_closed_loop_step_stops_at_step_max_iter() -> None:
+    """bench-standard, plain MPC with a tight OSQP tolerance (1e-6) and step_max_iter = 12: no
+    step's QP takes more than 12 ADMM iterations; a step that stops there applies its iterate
+    when the constraints hold to 10 eps (status 'inaccurate'), else its shifted plan and then a
+    safe stop; the run completes without contact."""
+    sc = load_scenario("bench-standard")
+    st = sc.strategy.model_copy(update={"guided": False, "osqp_eps": 1e-6, "step_max_iter": 12})
+    team = sc.build_team()
+    world = sc.build_world(team)
+    ctrl = MpcController(team, st, world, sc.command_velocity(), solver="osqp")
+    res = simulate(team, sc.q0_array(), ctrl, 3.0, dt=sc.dt, control_period=sc.control_period,
+                   world=world)
+    steps = [r for r in ctrl.results if "iterations" in r]
+    assert steps and max(r["iterations"] for r in steps) <= 12
+    assert any(r["status"] == "inaccurate" for r in steps)
+    assert any(r["status"] == "failed" for r in steps)
+    for r in steps:
+        assert r["mode"] == ("plan" if r["status"] in ("solved", "inaccurate") else
+                             "shifted_plan" if r["mode"] != "safe_stop" else "safe_stop")
+    assert res.status == "completed" and float(np.min(res.clearance)) > 0.0
 
 
 def test_time_limit_from_the_solve_period_and_candidates() -> None:

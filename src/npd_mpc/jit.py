@@ -93,7 +93,7 @@ def compiled(fn: ca.Function) -> ca.Function:
     except Exception as e:  # a function CasADi cannot generate code for
         return _fail(f"no C code for {fn.name()}: {e}", fn)
     key = hashlib.sha256(
-        "\0".join([source, " ".join(FLAGS), ca.__version__]).encode()
+        "\0".join([source, " ".join(FLAGS), str(getattr(ca, "__version__", ""))]).encode()
     ).hexdigest()[:20]
     hit = _loaded.get(key)
     if hit is not None:

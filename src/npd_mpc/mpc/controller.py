@@ -4,7 +4,9 @@ Every ``solve_period`` (default: the prediction step) the measured configuration
 full-model plant) is mapped to the reduced state z, the previous plan is shifted by the elapsed
 time and rolled out from z as the linearisation point, and the backend solves (one SQP iteration
 by default: real-time iteration). Calls in between (a control period shorter than the step) hold
-the current stage's planned input, as the prediction model does.
+the current stage's planned input, as the prediction model does. The active candidate's QP may
+take ``step_max_iter`` ADMM iterations (a deterministic step budget; ``qp_budget`` bounds its
+wall time on a loaded machine).
 
 Failure handling: a solve that fails, is infeasible, or whose clearance slack exceeds
 ``max_violation`` (contact predicted) never raises. The controller replays the shifted previous
@@ -102,9 +104,14 @@ class MpcController(Controller):
     With ``settings.guided`` (default) the guidance layer (:mod:`npd_mpc.guidance`) proposes
     routes in distinct homotopy classes and, when the analytic feasibility test says internal
     reconfiguration suffices, the "stay on the line" candidate with its posture targets; one
-    local MPC per candidate is solved (the active one every solve, one other in turn), and the
-    best usable one is applied (:class:`~npd_mpc.mpc.candidates.Chooser`). Without guidance,
-    or when no route is usable, the MPC tracks the commanded velocity ("free").
+    local MPC per candidate is solved: the active one in full every solve, one other in turn for
+    comparison, spread over three control steps (its reference, rollout and clearance rows; its
+    QP set up; its iterations: :meth:`_compare`), so that a step carries one whole QP and at
+    most a third of another. The best usable one is applied
+    (:class:`~npd_mpc.mpc.candidates.Chooser`); a switch won by a comparison, which started from
+    an earlier state, applies the active plan once more and the new route's own plan from the
+    next solve. When the active candidate fails, every other one is solved at once. Without
+    guidance, or when no route is usable, the MPC tracks the commanded velocity ("free").
     """
 
     def __init__(
@@ -174,6 +181,7 @@ class MpcController(Controller):
         self._x_sign: FloatArray | None = None
         self._pending: list[tuple[Candidate, Generator[None, None, None]]] = []
         self._deferred_why = ""  # why the active candidate was chosen, until its plan applies
+        self._warming = False
         self._now = 0.0
         self._t0 = 0.0
         self._pc = np.zeros(2)
@@ -315,8 +323,12 @@ class MpcController(Controller):
         factorisation) happens here, outside the control steps; the plan is kept as its warm
         start only."""
         target = self._target(z[:2])
-        for c in fresh:
-            self._solve(c, z, t, target)
+        self._warming = True  # outside the control steps: the offline iteration cap
+        try:
+            for c in fresh:
+                self._solve(c, z, t, target)
+        finally:
+            self._warming = False
         if self.active is None and fresh:  # the first plan: choose now, not in the first step
             s = self.settings
             self.active, _ = Chooser(s.switch_margin, s.switch_confirm).choose(
@@ -361,7 +373,9 @@ class MpcController(Controller):
         assert pr is not None
         if hasattr(c.backend, "iteration_cap"):
             compare_only = self.active is not None and c is not self.active
-            c.backend.iteration_cap = s.alternative_max_iter if compare_only else s.osqp_max_iter
+            c.backend.iteration_cap = (s.alternative_max_iter if compare_only else
+                                       s.osqp_max_iter if self._warming else s.step_max_iter)
+            c.backend.retry = not compare_only  # type: ignore[attr-defined]
         ref = self._reference(c, z, target)
         default = np.zeros((pr.horizon, self.team.n_u))
         default[:, :2] = ref.v_ref

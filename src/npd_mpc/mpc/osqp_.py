@@ -1,5 +1,9 @@
 """OSQP backend: sequential QPs with a fixed sparsity pattern, set up once and updated per solve.
 
+A solve runs in two phases (:meth:`OsqpBackend._subproblem_phases`): the QP set up (assembled,
+its vectors and matrix values updated, the KKT matrix refactorised), then the ADMM iterations;
+the guided MPC runs a comparison's phases in successive control steps.
+
 OSQP is set up on the first solve; later solves call ``update(q, l, u, Px, Ax)``: the cost
 Hessian's values may change from solve to solve (a contouring cost's blocks follow the route),
 the constraint matrix's always do, both within the pattern of the first solve (checked; a
@@ -7,9 +11,12 @@ different pattern sets OSQP up again). Primal and dual variables are warm-starte
 previous solution shifted by the elapsed stages. ``adaptive_rho_interval`` is fixed
 (iteration-based rho adaptation), so runs are deterministic unless the time budget is hit.
 
-Real-time budget: each QP may take at most ``osqp_max_iter`` ADMM iterations and
-:func:`qp_time_limit` seconds of wall time (``qp_budget`` of the solve period, shared by the
-``candidates`` QPs of a closed-loop step). When a solve stops at the budget its iterate is used
+Real-time budget: each QP may take at most :attr:`OsqpBackend.iteration_cap` ADMM iterations,
+a retry from cold duals included (in closed loop ``step_max_iter`` for the active candidate,
+``alternative_max_iter`` for a comparison; offline ``osqp_max_iter``), and :func:`qp_time_limit`
+seconds of wall time (``qp_budget`` of the solve period, shared by the ``candidates`` QPs of a
+closed-loop step). The iteration cap bounds a step deterministically; the wall-time limit only
+guards a loaded machine. When a solve stops at the budget its iterate is used
 only if its primal residual is within ``10 * osqp_eps`` (the clearance rows are backed off by
 ``osqp_eps``, so the plan's clearances hold to that order): status ``inaccurate``; otherwise the
 solve fails and the controller replays its shifted previous plan or stops safely.
@@ -79,6 +86,7 @@ class OsqpBackend(Backend):
         super().__init__(problem, clearance)
         self._solver: osqp.OSQP | None = None
         self._pattern: tuple[np.ndarray, ...] | None = None
+        self._pattern_of: tuple[np.ndarray, ...] = ()
         self._x: FloatArray | None = None
         self._y: FloatArray | None = None
         s = problem.settings
@@ -101,9 +109,13 @@ class OsqpBackend(Backend):
         self.accept_residual = 10.0 * s.osqp_eps
         #: solves that stopped at the iteration or time budget (accepted or not)
         self.budget_stops = 0
-        #: ADMM iterations the next solve may take (the guided MPC lowers it for the candidates
-        #: it only compares: ``alternative_max_iter``; such a solve is not retried)
+        #: ADMM iterations the next solve may take, a retry included (the closed-loop MPC sets
+        #: ``step_max_iter`` for the active candidate, ``alternative_max_iter`` for the ones it
+        #: only compares)
         self.iteration_cap = int(s.osqp_max_iter)
+        #: whether a solve that fails from the stored duals is retried from cold duals (within
+        #: what is left of the iterations and the time)
+        self.retry = True
 
     def reset(self) -> None:
         """Drop the OSQP workspace and warm-start data."""
@@ -209,14 +221,16 @@ class OsqpBackend(Backend):
         solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(n_rows))
         raw, iters, prim, x, y = self._run()
         left = self.time_limit - (time.perf_counter() - t_start)
-        if (_STATUS.get(raw) != "solved" and self._y is not None
-                and left > 0.25 * self.time_limit and self.iteration_cap >= self.options["max_iter"]):
+        spare = self.iteration_cap - iters
+        if (_STATUS.get(raw) != "solved" and self._y is not None and self.retry
+                and left > 0.25 * self.time_limit and spare >= 0.25 * self.iteration_cap):
             # stale duals or an adapted rho can stall ADMM: retry once from the primal guess
             # alone with the initial rho, within what is left of the budget
-            solver.update_settings(rho=self.problem.settings.osqp_rho, time_limit=left)
+            solver.update_settings(rho=self.problem.settings.osqp_rho, time_limit=left,
+                                   max_iter=spare)
             solver.warm_start(x=x0, y=np.zeros(n_rows))
             raw, more, prim, x, y = self._run()
-            solver.update_settings(time_limit=self.time_limit)
+            solver.update_settings(time_limit=self.time_limit, max_iter=self.iteration_cap)
             iters += more
         status = _STATUS.get(raw)
         if status is None:  # maximum iterations / time limit / non-convex

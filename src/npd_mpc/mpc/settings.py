@@ -144,8 +144,9 @@ class MpcSettings(ValidatedModel):
         default=2,
         ge=1,
         le=10,
-        description="Candidates solved per MPC step: the active one and the others in turn "
-        "(all of them when none is usable).",
+        description="Candidates solved per MPC step: the active one in full and up to this "
+        "many less one others in turn for comparison, each spread over three steps (reference "
+        "and clearance rows; QP set up; iterations); all of them at once when none is usable.",
     )
     alternative_max_iter: int = Field(
         default=25,
@@ -250,7 +251,19 @@ class MpcSettings(ValidatedModel):
     )
 
     # --- OSQP --------------------------------------------------------------------------------
-    osqp_max_iter: int = Field(default=4000, ge=10, description="OSQP iteration cap per QP.")
+    osqp_max_iter: int = Field(
+        default=4000, ge=10,
+        description="OSQP iteration cap per QP offline (npd-mpc plan with qp_solver 'osqp').",
+    )
+    step_max_iter: int = Field(
+        default=150,
+        ge=10,
+        description="ADMM iterations the active candidate's QP may take in one closed-loop step, "
+        "its retry from cold duals included (OSQP backend): the step's deterministic budget "
+        "(a warm-started QP takes ~10; 150 bounds the worst step at a few times the median). "
+        "A solve stopped by it keeps its iterate if the constraints hold to 10 osqp_eps, else "
+        "the controller falls back to its shifted plan.",
+    )
     osqp_eps: float = Field(default=1e-3, gt=0.0, description="OSQP absolute and relative tolerance.")
     osqp_rho: float = Field(default=1.0, gt=0.0, description="OSQP initial ADMM step rho.")
     osqp_scaling: int = Field(
@@ -331,7 +344,7 @@ class MpcSettings(ValidatedModel):
         "never take longer than the period; each of a step's candidate QPs gets an equal share "
         "as OSQP's time limit (wall clock: hit only on a loaded machine or a hard QP, where "
         "runs then depend on the machine). A solve stopped by it (or by "
-        "osqp_max_iter) keeps its iterate only if the constraints hold to 10 osqp_eps, else "
+        "step_max_iter) keeps its iterate only if the constraints hold to 10 osqp_eps, else "
         "the controller falls back to its shifted plan or a safe stop.",
     )
     nlp_method: Literal["ipopt", "sqp-rti", "fatrop"] = Field(
