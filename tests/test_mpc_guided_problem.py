@@ -215,6 +215,34 @@ class _FakeBackend:
         pass
 
 
+def test_heading_targets_stay_continuous_round_a_spiral(team_model) -> None:
+    """A route that turns by more than a full circle within the horizon (a polygon spiral), with
+    the platforms' headings several turns away from the route's: the first heading target lies
+    within pi of the current heading, each next one within pi of the one before, and every one
+    is the route's heading (turned by pi for an arm behind its platform) up to whole turns,
+    to 1e-9 rad (angles of order 10 rad)."""
+    _, model, z0 = team_model
+    pr = MpcProblem(model, MpcSettings(horizon=24, step=0.1))
+    z = z0.copy()
+    z[2::3] += np.array([4 * np.pi, -6 * np.pi, 2 * np.pi]) + 0.3
+    ang = np.linspace(0.0, 2.6 * np.pi, 40)
+    pts = z[:2] + np.stack([np.cos(ang), np.sin(ang)], axis=1) * (0.4 + 0.02 * ang[:, None])
+    route = Polyline(pts - pts[0] + z[:2])
+    sign = np.array([1.0, -1.0, 1.0])
+    ref = route_reference(pr, z, 0.0, route, 2.0, np.zeros(model.n_u), w_contour=1.0,
+                          w_lag=1.0, x_sign=sign, x_lower=np.full(3, 0.3))
+    phi = ref.phi_ref  # (H, N)
+    tang = np.diff(ref.track, axis=0)
+    tan_k = route.tangent(route.project(z[:2]) + 2.0 * pr.stage_times[1:])
+    heading = np.arctan2(tan_k[:, 1], tan_k[:, 0])
+    want = heading[:, None] + np.where(sign < 0, np.pi, 0.0)[None, :]
+    turns = (phi - want) / (2 * np.pi)
+    assert np.max(np.abs(turns - np.round(turns))) < 1e-9 / (2 * np.pi)
+    assert np.all(np.abs(phi[0] - z[2::3][:3]) <= np.pi + 1e-12)
+    assert np.all(np.abs(np.diff(phi, axis=0)) <= np.pi + 1e-12)
+    assert np.ptp(np.unwrap(np.arctan2(tang[:, 1], tang[:, 0]))) > 2 * np.pi  # it does turn
+
+
 def _cand(label: str, kind: str, score: float, usable: bool = True) -> Candidate:
     c = Candidate(label=label, kind=kind, backend=_FakeBackend())  # type: ignore[arg-type]
     c.score, c.usable, c.result = score, usable, object()  # type: ignore[assignment]

@@ -99,11 +99,12 @@ def route_reference(
     n = problem.n
     phis = np.asarray(z[2::3][:n], dtype=float)
     back = np.where(np.asarray(x_sign) < 0.0, math.pi, 0.0)
-    phi_ref = np.empty((h, n))
-    prev = phis
-    for k in range(h):  # unwrapped stage by stage so that a turning route stays continuous
-        prev = wrap_to(heading[k] + back, prev)
-        phi_ref[k] = prev
+    # unwrapped stage by stage so that a turning route stays continuous: the first stage next
+    # to the current headings, each later one within pi of the one before
+    target = heading[:, None] + back[None, :]  # (H, N)
+    first = wrap_to(target[0], phis)
+    steps = wrap_to(np.diff(target, axis=0), 0.0)
+    phi_ref = np.concatenate([first[None, :], first[None, :] + np.cumsum(steps, axis=0)])
     ref = Reference(v_ref=v_ref, phi_ref=phi_ref, u_prev=np.asarray(u_prev, dtype=float),
                     track=r, track_weight=tw, x_sign=np.asarray(x_sign, dtype=float),
                     x_lower=np.asarray(x_lower, dtype=float))
