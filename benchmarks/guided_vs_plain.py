@@ -35,12 +35,14 @@ VARIANTS = {"plain": {"guided": False}, "guided": {}}
 def _run(job: tuple[dict[str, Any], str, str]) -> dict[str, Any]:
     data, sid, variant = job
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    from npd_mpc import jit
     from npd_mpc.run import run_scenario
     from npd_mpc.scenario import scenario_from_dict
 
     sc = scenario_from_dict(data, sid).with_strategy("mpc-osqp")
     sc = sc.model_copy(update={"strategy": sc.strategy.model_copy(update=VARIANTS[variant])})
-    m = run_scenario(sc, figures=False).metrics
+    with jit.suspended():  # as in a batch: runs too short to earn a compilation back
+        m = run_scenario(sc, figures=False).metrics
     route = (m.get("mpc_route") or {}).get("initial", "")
     return {"id": sid, "family": sid.rsplit("-s", 1)[0], "variant": variant,
             "success": bool(m["success"]), "status": m["status"],

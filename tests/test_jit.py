@@ -122,3 +122,47 @@ def test_off_by_environment(fresh, monkeypatch) -> None:
     assert jit.status() == {"compiled": 0, "cached": 0, "failed": 0, "reason": ""}
     fn = NumericFunction(jit.compiled(f))
     assert fn.call_all([0.0, 1.0, 0.0], np.eye(2))[0][0] == 0.0
+
+
+def test_suspended_compiles_nothing_unless_asked(fresh, monkeypatch) -> None:
+    """Inside ``suspended`` (every batch run) nothing is compiled; NPD_MPC_JIT=1 still asks for
+    it; the state is restored on leaving, also after an exception."""
+    f = _function(5.0)
+    with jit.suspended():
+        assert not jit.enabled() and jit.compiled(f) is f
+        with jit.suspended():
+            assert not jit.enabled()
+        assert not jit.enabled()
+        monkeypatch.setenv("NPD_MPC_JIT", "1")
+        assert jit.enabled()
+        monkeypatch.delenv("NPD_MPC_JIT")
+    assert jit.enabled()
+    with pytest.raises(RuntimeError), jit.suspended():
+        raise RuntimeError("boom")
+    assert jit.enabled() and jit.status()["compiled"] == 0
+
+
+def test_a_batch_run_uses_the_virtual_machine(fresh) -> None:
+    from npd_mpc.batch import default_run
+    from npd_mpc.scenario import load_scenario
+
+    sc = load_scenario("bench-standard").model_copy(update={"duration": 0.3})
+    m = default_run(sc, "mpc-osqp")
+    assert m["status"] == "completed"
+    assert jit.status()["compiled"] == 0 and not list(fresh.glob("*.so"))
+
+
+def test_the_cache_keeps_the_newest_libraries(fresh, monkeypatch) -> None:
+    import os
+    import time
+
+    monkeypatch.setattr(jit, "MAX_FILES", 2)
+    made = []
+    for k, scale in enumerate((1.0, 2.0, 3.0)):
+        before = set(fresh.glob("*.so"))
+        jit.compiled(_function(scale))
+        (new,) = set(fresh.glob("*.so")) - before
+        stamp = time.time() - 100 + 10 * k  # written in this order
+        os.utime(new, (stamp, stamp))
+        made.append(new)
+    assert set(fresh.glob("*.so")) == set(made[1:]) and jit.status()["compiled"] == 3

@@ -28,6 +28,8 @@ def _scenario(tall: bool = False) -> Scenario:
     """bench-standard; ``tall``: its obstacle replaced by a tall cylinder on the line (the
     object must pass it on the left or the right: both detours stay candidates)."""
     sc = load_scenario("bench-standard")
+    # the largest wall-time budget (1 s a QP): a loaded machine does not change the outcome
+    sc = sc.model_copy(update={"strategy": sc.strategy.model_copy(update={"qp_budget": 10.0})})
     if not tall:
         return sc
     data = sc.model_dump(mode="json", exclude_none=True)

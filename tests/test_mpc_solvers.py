@@ -166,11 +166,14 @@ def test_the_retry_from_cold_duals_shares_the_iteration_cap() -> None:
 
 def test_a_closed_loop_step_stops_at_step_max_iter() -> None:
     """bench-standard, plain MPC with a tight OSQP tolerance (1e-6) and step_max_iter = 12: no
-    step's QP takes more than 12 ADMM iterations; a step that stops there applies its iterate
-    when the constraints hold to 10 eps (status 'inaccurate'), else its shifted plan and then a
-    safe stop; the run completes without contact."""
+    step's QP takes more than 12 ADMM iterations; a step that stops there without its
+    constraints holding to 10 eps fails and replays its shifted plan, then stops safely (the
+    iterate kept when they hold: test_budget_stops_fall_back_or_keep_a_feasible_iterate); the
+    run completes without contact."""
     sc = load_scenario("bench-standard")
-    st = sc.strategy.model_copy(update={"guided": False, "osqp_eps": 1e-6, "step_max_iter": 12})
+    # (the largest wall-time budget, 1 s a QP: a loaded machine does not change the outcome)
+    st = sc.strategy.model_copy(update={"guided": False, "osqp_eps": 1e-6, "step_max_iter": 12,
+                                        "qp_budget": 10.0})
     team = sc.build_team()
     world = sc.build_world(team)
     ctrl = MpcController(team, st, world, sc.command_velocity(), solver="osqp")
@@ -178,8 +181,7 @@ def test_a_closed_loop_step_stops_at_step_max_iter() -> None:
                    world=world)
     steps = [r for r in ctrl.results if "iterations" in r]
     assert steps and max(r["iterations"] for r in steps) <= 12
-    assert any(r["status"] == "inaccurate" for r in steps)
-    assert any(r["status"] == "failed" for r in steps)
+    assert any(r["status"] == "failed" and r["iterations"] == 12 for r in steps)  # stopped
     for r in steps:
         assert r["mode"] == ("plan" if r["status"] in ("solved", "inaccurate") else
                              "shifted_plan" if r["mode"] != "safe_stop" else "safe_stop")

@@ -238,9 +238,11 @@ def default_run(scenario: Scenario, strategy: str) -> dict[str, Any]:
     """Run ``strategy`` on ``scenario`` with :func:`npd_mpc.run.run_scenario` (no files written);
     the metrics plus the simulation ``status`` and ``reason``, and the feasibility test's report
     for the ``reconfiguration`` kind when the run did not evaluate it."""
+    from . import jit
     from .run import run_scenario
 
-    outcome = run_scenario(scenario, strategy=strategy, out_dir=None, figures=False)
+    with jit.suspended():  # a batch run is too short to earn a compilation back (npd_mpc.jit)
+        outcome = run_scenario(scenario, strategy=strategy, out_dir=None, figures=False)
     metrics = dict(outcome.metrics)
     result = getattr(outcome, "result", None)
     if result is not None:

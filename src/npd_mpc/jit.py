@@ -12,7 +12,13 @@ The library is named after a hash of the C source, the flags and the CasADi vers
 seen before (the same link lengths, N, horizon) loads in milliseconds in any process, and
 workers that compile the same function at once cannot collide (each writes its own temporary
 file and renames it into place). Cache folder: ``$NPD_MPC_CACHE``, else
-``$XDG_CACHE_HOME/npd_mpc`` or ``~/.cache/npd_mpc``. ``NPD_MPC_JIT=0`` turns compilation off.
+``$XDG_CACHE_HOME/npd_mpc`` or ``~/.cache/npd_mpc``; it keeps the ``MAX_FILES`` most recent
+libraries (about 70 kB each).
+
+Compiling a new team's functions takes ~1.5 s of CPU, which a control loop earns back after a few
+thousand steps (a few minutes at 0.1 s), a batch run of a few hundred steps never: inside
+:func:`suspended` (every batch run) the virtual machine runs unless ``NPD_MPC_JIT=1`` asks for
+compilation. ``NPD_MPC_JIT=0`` turns it off everywhere.
 
 When no compiler works, :func:`compiled` returns the function unchanged (the virtual machine:
 slower, the same numbers) and says why once, as a warning; :func:`status` tells which it was.
@@ -20,29 +26,61 @@ slower, the same numbers) and says why once, as a warning; :func:`status` tells 
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
 import subprocess
 import tempfile
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import casadi as ca
 
-__all__ = ["cache_dir", "compiled", "enabled", "status"]
+__all__ = ["cache_dir", "compiled", "enabled", "status", "suspended"]
 
 FLAGS = ("-O1", "-fPIC", "-shared")
 #: longest a compilation may take [s] before the virtual machine is used instead
 TIMEOUT = 120.0
+#: libraries the cache keeps (the least recently written go first)
+MAX_FILES = 2000
 
 _loaded: dict[str, ca.Function] = {}
 _state = {"compiled": 0, "cached": 0, "failed": 0, "reason": ""}
+_suspended = [0]
 
 
 def enabled() -> bool:
-    """False when ``NPD_MPC_JIT`` is set to 0 / false / no / off."""
-    return os.environ.get("NPD_MPC_JIT", "1").strip().lower() not in ("0", "false", "no", "off")
+    """Whether :func:`compiled` compiles: ``NPD_MPC_JIT`` = 0 / false / no / off: never;
+    1 / true / yes / on: always; unset: except inside :func:`suspended`."""
+    env = os.environ.get("NPD_MPC_JIT", "").strip().lower()
+    if env in ("0", "false", "no", "off"):
+        return False
+    if env in ("1", "true", "yes", "on"):
+        return True
+    return not _suspended[0]
+
+
+@contextlib.contextmanager
+def suspended() -> Iterator[None]:
+    """No compilation inside (unless ``NPD_MPC_JIT=1``): for runs too short to earn it back,
+    such as a batch's."""
+    _suspended[0] += 1
+    try:
+        yield
+    finally:
+        _suspended[0] -= 1
+
+
+def _prune(folder: Path) -> None:
+    """Keep the ``MAX_FILES`` most recently written libraries of ``folder``."""
+    try:
+        libs = sorted(folder.glob("*.so"), key=lambda p: p.stat().st_mtime)
+        for old in libs[: max(len(libs) - MAX_FILES, 0)]:
+            old.unlink(missing_ok=True)
+    except OSError:  # another process pruned first, or a read-only folder: nothing to do
+        pass
 
 
 def cache_dir() -> Path:
@@ -125,6 +163,7 @@ def compiled(fn: ca.Function) -> ca.Function:
                 msg = (run.stderr or run.stdout).strip().splitlines()
                 return _fail(f"{cc} failed: {msg[0] if msg else run.returncode}", fn)
             os.replace(out_tmp, lib)
+        _prune(folder)
         out = ca.external(fn.name(), str(lib))
     except (OSError, subprocess.SubprocessError, RuntimeError) as e:
         return _fail(f"compiling {fn.name()} failed: {e}", fn)
