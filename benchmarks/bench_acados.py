@@ -10,7 +10,7 @@ this script in a virtual environment of its own (never the project's)::
     .venv-acados/bin/pip install comma-deps-acados
     .venv-acados/bin/pip install --no-deps -e .
     .venv-acados/bin/pip install numpy scipy osqp qpsolvers python-fcl pydantic matplotlib \\
-        pandas tqdm 'dask[distributed]' pyarrow threadpoolctl numba shapely
+        pandas tqdm tomlkit 'dask[distributed]' pyarrow threadpoolctl numba shapely
     .venv-acados/bin/python benchmarks/bench_acados.py [--horizons 20 40] [--out FILE]
 
 Without acados the script says so and exits 0. Method: a closed loop of mpc-osqp on

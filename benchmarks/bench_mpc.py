@@ -307,16 +307,21 @@ def main(argv: list[str] | None = None) -> int:
             f"Command: `.venv/bin/python {cmd.strip()}`", "", table(rows, ref), "",
             "Where a step goes (medians):", "", split_table(rows)]
     if args.scaling:
-        srows = []
-        for n, h in [(3, 20), (6, 20), (12, 20), (3, 10), (3, 40)]:
-            s2 = ring_scenario(sc, n, h)
-            for b in [b for b in args.backends if b != "do-mpc"]:
-                r = run(s2, b, min(args.steps, 30))
-                r["backend"] = f"{b} N={n} H={h}"
-                srows.append(r)
-                print(f"  {r['backend']}: median {r['median_ms']:.2f} ms", flush=True)
-        text += ["", "## Step time against N and horizon (ring formations, 30 steps)", "",
-                 table(srows, None), "", split_table(srows)]
+        configs = [(3, 20), (6, 20), (12, 20), (3, 10), (3, 40)]
+        mine = [b for b in args.backends if b != "do-mpc"]
+        sper: dict[str, list[dict[str, Any]]] = {}
+        for rep in range(args.repeat):  # interleaved as above
+            for n, h in configs:
+                s2 = ring_scenario(sc, n, h)
+                for b in mine:
+                    r = run(s2, b, min(args.steps, 30))
+                    r["backend"] = f"{b} N={n} H={h}"
+                    sper.setdefault(r["backend"], []).append(r)
+                    print(f"  {r['backend']} (run {rep + 1}): median {r['median_ms']:.2f} ms",
+                          flush=True)
+        srows = [pooled(v) for v in sper.values()]
+        text += ["", f"## Step time against N and horizon (ring formations, 30 steps x "
+                 f"{args.repeat} runs)", "", table(srows, None), "", split_table(srows)]
         for b in [b for b in args.backends if b != "do-mpc"]:
             med = {r["backend"].split(" ")[-1]: r["median_ms"] for r in srows
                    if r["backend"].startswith(b + " N=3")}

@@ -55,22 +55,34 @@ def record(path: str, n_qps: int) -> tuple[list[Any], list[float], list[np.ndarr
     sols: list[np.ndarray] = []
     from npd_mpc.mpc import osqp_
 
-    orig = osqp_.OsqpBackend.solve_qp
+    # a solve is the QP loaded into OSQP (update, factorisation) and its iterations, which a
+    # comparison runs in different control steps: each backend's load time is kept until its
+    # iterations
+    load, iterate = osqp_.OsqpBackend._load, osqp_.OsqpBackend._iterate
+    loaded: dict[int, float] = {}
 
-    def spy(self: Any, qp: Any, x0: np.ndarray) -> Any:
+    def spy_load(self: Any, qp: Any) -> Any:
         t = time.perf_counter()
-        out = orig(self, qp, x0)
-        times.append(time.perf_counter() - t)
+        out = load(self, qp)
+        loaded[id(self)] = time.perf_counter() - t
+        return out
+
+    def spy_iterate(self: Any, qp: Any, x0: np.ndarray) -> Any:
+        t = time.perf_counter()
+        out = iterate(self, qp, x0)
+        times.append(time.perf_counter() - t + loaded.pop(id(self), 0.0))
         qps.append(qp)
         sols.append(out[1])
         return out
 
-    osqp_.OsqpBackend.solve_qp = spy  # type: ignore[method-assign]
+    osqp_.OsqpBackend._load = spy_load  # type: ignore[method-assign]
+    osqp_.OsqpBackend._iterate = spy_iterate  # type: ignore[method-assign]
     try:
         simulate(team, sc.q0_array(), ctrl, sc.duration, dt=sc.dt,
                  control_period=sc.control_period, world=world)
     finally:
-        osqp_.OsqpBackend.solve_qp = orig  # type: ignore[method-assign]
+        osqp_.OsqpBackend._load = load  # type: ignore[method-assign]
+        osqp_.OsqpBackend._iterate = iterate  # type: ignore[method-assign]
     keep = np.unique(np.linspace(0, len(qps) - 1, min(n_qps, len(qps))).astype(int))
     assert ctrl.problem is not None
     return [qps[i] for i in keep], [times[i] for i in keep], [sols[i] for i in keep], ctrl.problem

@@ -164,16 +164,37 @@ def test_the_retry_from_cold_duals_shares_the_iteration_cap() -> None:
         assert int(be._solver.settings.max_iter) == 100  # restored for the next solve
 
 
+def test_a_solve_stopped_by_the_step_budget_goes_on_when_nothing_is_usable() -> None:
+    """The active candidate's QP that stops at ``iteration_cap`` with its constraints not
+    holding to 10 eps goes on from where it stopped, up to ``rescue_cap`` in all (the answer
+    is then OSQP's solution, to its tolerance); a comparison's (no retry) stops there."""
+    pr, cm, z0 = _problem(osqp_eps=1e-7, osqp_max_iter=4000)
+    rng = np.random.default_rng(1)
+    n = 12
+    pattern = np.eye(n, dtype=bool) | (rng.uniform(size=(n, n)) < 0.3)
+    qp = _equality_qp(rng, n, 5, pattern | pattern.T)
+    exact = _kkt(qp, n)
+    active = OsqpBackend(pr, cm)
+    active.iteration_cap = 10
+    status, w, iters, res, detail = active.solve_qp(qp, np.zeros(n))
+    assert active.rescues == 1 and 10 < iters <= 4000 and status == "solved"
+    np.testing.assert_allclose(w, exact, atol=1e-4)
+    compare = OsqpBackend(pr, cm)
+    compare.iteration_cap, compare.retry = 10, False
+    status, w, iters, res, detail = compare.solve_qp(qp, np.zeros(n))
+    assert compare.rescues == 0 and iters == 10 and status == "failed" and w is None
+
+
 def test_a_closed_loop_step_stops_at_step_max_iter() -> None:
-    """bench-standard, plain MPC with a tight OSQP tolerance (1e-6) and step_max_iter = 12: no
-    step's QP takes more than 12 ADMM iterations; a step that stops there without its
+    """bench-standard, plain MPC with a tight OSQP tolerance (1e-6) and step_max_iter = 12 (and
+    no room to go on: osqp_max_iter = 12 too): no step's QP takes more than 12 ADMM iterations; a step that stops there without its
     constraints holding to 10 eps fails and replays its shifted plan, then stops safely (the
     iterate kept when they hold: test_budget_stops_fall_back_or_keep_a_feasible_iterate); the
     run completes without contact."""
     sc = load_scenario("bench-standard")
     # (the largest wall-time budget, 1 s a QP: a loaded machine does not change the outcome)
     st = sc.strategy.model_copy(update={"guided": False, "osqp_eps": 1e-6, "step_max_iter": 12,
-                                        "qp_budget": 10.0})
+                                        "osqp_max_iter": 12, "qp_budget": 10.0})
     team = sc.build_team()
     world = sc.build_world(team)
     ctrl = MpcController(team, st, world, sc.command_velocity(), solver="osqp")

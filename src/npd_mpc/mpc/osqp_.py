@@ -13,7 +13,9 @@ previous solution shifted by the elapsed stages. ``adaptive_rho_interval`` is fi
 
 Real-time budget: each QP may take at most :attr:`OsqpBackend.iteration_cap` ADMM iterations,
 a retry from cold duals included (in closed loop ``step_max_iter`` for the active candidate,
-``alternative_max_iter`` for a comparison; offline ``osqp_max_iter``), and :func:`qp_time_limit`
+``alternative_max_iter`` for a comparison; offline ``osqp_max_iter``); the active candidate's QP
+stopped there without an iterate to keep goes on up to ``osqp_max_iter`` (rare: the hard steps
+a fallback would otherwise take), and every QP has :func:`qp_time_limit`
 seconds of wall time (``qp_budget`` of the solve period, shared by the ``candidates`` QPs of a
 closed-loop step). The iteration cap bounds a step deterministically; the wall-time limit only
 guards a loaded machine. When a solve stops at the budget its iterate is used
@@ -114,8 +116,14 @@ class OsqpBackend(Backend):
         #: only compares)
         self.iteration_cap = int(s.osqp_max_iter)
         #: whether a solve that fails from the stored duals is retried from cold duals (within
-        #: what is left of the iterations and the time)
+        #: what is left of the iterations and the time), and one stopped by ``iteration_cap``
+        #: without a usable iterate goes on up to ``rescue_cap`` (the active candidate's, and
+        #: offline solves; not a comparison's)
         self.retry = True
+        #: the most ADMM iterations a solve stopped by ``iteration_cap`` may go on to
+        self.rescue_cap = int(s.osqp_max_iter)
+        #: solves that went on past ``iteration_cap``
+        self.rescues = 0
 
     def reset(self) -> None:
         """Drop the OSQP workspace and warm-start data."""
@@ -232,6 +240,19 @@ class OsqpBackend(Backend):
             raw, more, prim, x, y = self._run()
             solver.update_settings(time_limit=self.time_limit, max_iter=self.iteration_cap)
             iters += more
+        left = self.time_limit - (time.perf_counter() - t_start)
+        if (raw == "maximum iterations reached" and self.retry and left > 0
+                and not (math.isfinite(prim) and prim <= self.accept_residual)
+                and self.rescue_cap > iters):
+            # stopped by the step's budget with no iterate to keep: go on from where it stopped
+            # (OSQP continues from its last iterate) up to rescue_cap iterations in all, within
+            # the wall-time budget, rather than fall back (a safe stop can leave the team in a
+            # moving obstacle's way)
+            solver.update_settings(max_iter=self.rescue_cap - iters, time_limit=left)
+            raw, more, prim, x, y = self._run()
+            solver.update_settings(time_limit=self.time_limit, max_iter=self.iteration_cap)
+            iters += more
+            self.rescues += 1
         status = _STATUS.get(raw)
         if status is None:  # maximum iterations / time limit / non-convex
             self.budget_stops += raw in ("maximum iterations reached", "run time limit reached")

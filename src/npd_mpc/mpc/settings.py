@@ -253,7 +253,9 @@ class MpcSettings(ValidatedModel):
     # --- OSQP --------------------------------------------------------------------------------
     osqp_max_iter: int = Field(
         default=4000, ge=10,
-        description="OSQP iteration cap per QP offline (npd-mpc plan with qp_solver 'osqp').",
+        description="OSQP iteration cap per QP offline (npd-mpc plan with qp_solver 'osqp'); in "
+        "closed loop, the most the active candidate's QP may go on to when it stopped at "
+        "step_max_iter with no iterate to keep (within qp_budget).",
     )
     step_max_iter: int = Field(
         default=150,
@@ -262,7 +264,7 @@ class MpcSettings(ValidatedModel):
         "its retry from cold duals included (OSQP backend): the step's deterministic budget "
         "(a warm-started QP takes ~10; 150 bounds the worst step at a few times the median). "
         "A solve stopped by it keeps its iterate if the constraints hold to 10 osqp_eps, else "
-        "the controller falls back to its shifted plan.",
+        "it goes on up to osqp_max_iter within qp_budget before the controller falls back.",
     )
     osqp_eps: float = Field(default=1e-3, gt=0.0, description="OSQP absolute and relative tolerance.")
     osqp_rho: float = Field(default=1.0, gt=0.0, description="OSQP initial ADMM step rho.")
