@@ -43,12 +43,14 @@ class _Spy:
 
     def __init__(self, monkeypatch, ctrl: MpcController, before=None) -> None:
         self.ctrl, self.before = ctrl, before
-        self.calls: list[list[tuple[int, str]]] = []
-        self.owner: dict[int, int] = {}  # id(clearance model) -> id(backend)
+        # the objects themselves are kept (not only their ids, which Python reuses once an
+        # object is freed, as a dropped candidate's are)
+        self.calls: list[list[tuple[Any, str]]] = []
+        self.owner: dict[int, tuple[Any, Any]] = {}  # id(clearance model) -> (it, its backend)
         self.times: list[float] = []
         self.predictions: list[Any] = []
         self.active: list[str] = []
-        events: list[tuple[int, str]] = []
+        events: list[tuple[Any, str]] = []
         self._events = events
         rows, load, iterate = ClearanceModel.rows, OsqpBackend._load, OsqpBackend._iterate
         replan = MpcController._replan
@@ -61,20 +63,20 @@ class _Spy:
             finally:
                 quiet["on"] = False
 
-        def note(who: int, what: str) -> None:
+        def note(who: Any, what: str) -> None:
             if not quiet["on"]:
                 events.append((who, what))
 
         def spy_rows(cm, *a, **k):
-            note(id(cm), "rows")
+            note(cm, "rows")
             return rows(cm, *a, **k)
 
         def spy_load(b, *a, **k):
-            note(id(b), "load")
+            note(b, "load")
             return load(b, *a, **k)
 
         def spy_iterate(b, *a, **k):
-            note(id(b), "iterate")
+            note(b, "iterate")
             return iterate(b, *a, **k)
 
         monkeypatch.setattr(MpcController, "_replan", spy_replan)
@@ -92,7 +94,7 @@ class _Spy:
         self._events.clear()
         u = self.ctrl(t, q)
         for c in self.ctrl.candidates:
-            self.owner[id(c.backend.clearance)] = id(c.backend)
+            self.owner[id(c.backend.clearance)] = (c.backend.clearance, c.backend)
         self.calls.append(list(self._events))
         self.times.append(t)
         self.predictions.append(self.ctrl.prediction)
@@ -106,7 +108,8 @@ class _Spy:
         """Call k's phases per backend."""
         out: dict[int, list[str]] = defaultdict(list)
         for who, what in self.calls[k]:
-            out[self.owner.get(who, who)].append(what)
+            backend = self.owner[id(who)][1] if id(who) in self.owner else who
+            out[id(backend)].append(what)
         return out
 
 
