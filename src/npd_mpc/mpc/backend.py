@@ -13,7 +13,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -21,7 +21,9 @@ from ..team import FloatArray
 from .clearance import ClearanceModel
 from .problem import ClearanceRows, MpcProblem, Reference
 
-__all__ = ["Backend", "SolveResult", "Subsolution", "stage_index"]
+__all__ = ["Backend", "SolveResult", "Subsolution", "run_phases", "stage_index"]
+
+T = TypeVar("T")
 
 #: Statuses a solve can end with. ``solved`` and ``inaccurate`` give a usable plan.
 OK_STATUSES = ("solved", "inaccurate")
@@ -102,6 +104,16 @@ def stage_index(shift: int | np.ndarray, stages: int, horizon: int) -> np.ndarra
     return np.minimum(idx[:stages], stages - 1)
 
 
+def run_phases(gen: Generator[None, None, T]) -> T:
+    """Run a phase generator (:meth:`Backend.solve_phases` and the like) to its end; its
+    return value."""
+    while True:
+        try:
+            next(gen)
+        except StopIteration as done:
+            return done.value  # type: ignore[no-any-return]
+
+
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
@@ -159,13 +171,8 @@ class Backend(ABC):
     ) -> SolveResult:
         """Solve from state ``z0`` at time ``t0`` [s], starting at the guess (zbar, ubar): every
         phase of :meth:`solve_phases` at once (the arguments are described there)."""
-        gen = self.solve_phases(z0, t0, ref, zbar, ubar, iterations, tolerance, callback,
-                                phased=False)
-        while True:
-            try:
-                next(gen)
-            except StopIteration as done:
-                return done.value  # type: ignore[no-any-return]
+        return run_phases(self.solve_phases(z0, t0, ref, zbar, ubar, iterations, tolerance,
+                                            callback, phased=False))
 
     def solve_phases(
         self,

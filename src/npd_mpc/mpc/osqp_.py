@@ -36,7 +36,7 @@ import scipy.sparse as sp
 
 from ..errors import SolverError
 from ..team import FloatArray
-from .backend import Backend, Subsolution, stage_index
+from .backend import Backend, Subsolution, run_phases, stage_index
 from .clearance import ClearanceModel
 from .problem import ClearanceRows, MpcProblem, QpData, Reference
 from .settings import MpcSettings
@@ -278,12 +278,7 @@ class OsqpBackend(Backend):
         rows: ClearanceRows,
         timing: dict[str, float],
     ) -> Subsolution:
-        gen = self._subproblem_phases(z0, zbar, ubar, ref, rows, timing)
-        while True:
-            try:
-                next(gen)
-            except StopIteration as done:
-                return done.value  # type: ignore[no-any-return]
+        return run_phases(self._subproblem_phases(z0, zbar, ubar, ref, rows, timing))
 
     def _subproblem_phases(
         self,
