@@ -396,3 +396,29 @@ def test_rows_that_do_not_fit_the_pattern_are_refused(bench) -> None:
         pr.qp_bounds(z0, zbar, ubar, ref, bad)
     ok = ClearanceRows.empty(pr.horizon, pr.layout.k_pairs, model.n_z, pr.row_theta)
     assert pr.qp(z0, zbar, ubar, ref, ok).A.nnz == pr.A_pattern.nnz
+
+
+def test_min_predicted_and_pair_names_agree_with_their_definitions(bench) -> None:
+    """ClearanceRows.min_predicted is the minimum of predicted() over the active rows (inf when
+    none; the same sums in another order: 1e-12 m), for rows with their own offsets and for
+    rows linearised at one trajectory; pair_names() is the sorted set of labels, which are made
+    lazily from the row codes and equal the eager ones."""
+    team, model, z0, s, pr = bench
+    cm = ClearanceModel(_world(team), model, s.pairs_per_stage, 3.0, midpoints=s.midpoints)
+    rng = np.random.default_rng(4)
+    for seed in range(3):
+        zbar, _ = _guess(pr, z0, seed)
+        rows = cm.rows(zbar, 0.1 * np.arange(1, pr.horizon + 1))
+        rows.active &= rng.random(rows.active.shape) < 0.7
+        zz = zbar + 0.05 * rng.standard_normal(zbar.shape)
+        want = float(np.min(rows.predicted(zz)[rows.active]))
+        assert rows.min_predicted(zz) == pytest.approx(want, abs=1e-12)
+        plain = ClearanceRows(rows.distance, rows.grad, rows.active, rows.theta, point=zbar)
+        assert plain.min_predicted(zz) == pytest.approx(
+            float(np.min(plain.predicted(zz)[rows.active])), abs=1e-12)
+        names = rows.pair_names()
+        assert names and names == sorted({lab for stage in rows.labels for lab in stage})
+        assert any(n.endswith("@mid") for n in names) == bool(s.midpoints)
+    none = ClearanceRows.empty(pr.horizon, pr.layout.k_pairs, model.n_z, pr.row_theta)
+    assert none.min_predicted(zbar) == np.inf and none.pair_names() == []
+    assert none.labels == [[] for _ in range(pr.horizon)]

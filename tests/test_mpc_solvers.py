@@ -362,3 +362,38 @@ def test_sqp_rti_in_closed_loop(guided: bool) -> None:
                    world=world)
     assert res.status == "completed", res.reason
     assert all(r["mode"] == "plan" for r in res.info)
+
+
+@pytest.mark.parametrize("shift", ["one", "two", "map"])
+def test_duals_shift_block_by_block(shift: str) -> None:
+    """OsqpBackend.shift_duals moves each row block's duals by stages (the box rows of z over
+    H+1 stages, of u and the slacks over H; dynamics, arm, rates and clearance rows over H),
+    the last stage repeated: checked against a per-row rebuild from the row blocks (a uniform
+    shift of one and two stages, and the stage map of a non-uniform grid), exactly, twice in a
+    row (the second from the gather index kept for the first)."""
+    pr, cm, _ = _problem()
+    lay, h = pr.layout, pr.horizon
+    m = {"one": 1, "two": 2, "map": np.array([0, 2, 3, 3, 5, 5])}[shift]
+    old = {1: np.arange(h) + 1, 2: np.arange(h) + 2}.get(m if np.ndim(m) == 0 else -1, m)
+    be = OsqpBackend(pr, cm)
+    rng = np.random.default_rng(2)
+    blocks = pr.row_blocks
+    box = blocks["box"].start
+    segs = [(box, h + 1, lay.n_z), (box + lay.u0, h, lay.n_u), (box + lay.s0, h, lay.k_pairs),
+            (blocks["dynamics"].start, h, lay.n_z), (blocks["arm_x"].start, h, pr.n),
+            (blocks["rates"].start, h, 4 * pr.n), (blocks["clearance"].start, h, lay.k_pairs)]
+    assert sum(st * per for _, st, per in segs) == pr.n_rows
+    for _ in range(2):
+        y = rng.standard_normal(pr.n_rows)
+        want = y.copy()
+        for start, stages, per in segs:
+            src = np.concatenate([old, [h]]) if stages == h + 1 else old
+            for k in range(stages):
+                j = min(int(src[k]), stages - 1)
+                want[start + k * per : start + (k + 1) * per] = y[start + j * per : start + (j + 1) * per]
+        be._y = y.copy()
+        be.shift_duals(m)
+        assert np.array_equal(be._y, want)
+    be._y = y.copy()
+    be.shift_duals(0)
+    assert np.array_equal(be._y, y)

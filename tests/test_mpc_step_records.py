@@ -298,6 +298,10 @@ def test_a_step_records_the_plan_it_applies_also_when_it_switches(monkeypatch) -
         if r["mode"] == "plan":
             assert r["route"] == p.route
             assert r["min_predicted_clearance"] == pytest.approx(p.min_clearance, abs=1e-12)
+            # the pairs named lazily from the plan's rows: sorted, distinct, platform pairs
+            # (the robots are within the cut-off of each other from the start)
+            assert p.active_pairs == sorted(set(p.active_pairs))
+            assert "platform0-platform1" in p.active_pairs
 
 
 def test_usable_looking_plans_all_refused_count_as_blocked_and_the_retry_keeps_the_goal(

@@ -80,13 +80,18 @@ class NumericFunction:
     """
 
     def __init__(self, fn: ca.Function) -> None:
-        ins = [ca.MX.sym(fn.name_in(k), fn.sparsity_in(k)) for k in range(fn.n_in())]
-        outs = [ca.densify(o) for o in fn.call(ins)]
-        self.function = ca.Function(fn.name() + "_dense", ins, outs)
+        if all(fn.sparsity_out(k).is_dense() for k in range(fn.n_out())):
+            self.function = fn  # no wrapper: its MX layer would cost a few us per call
+        else:
+            ins = [ca.MX.sym(fn.name_in(k), fn.sparsity_in(k)) for k in range(fn.n_in())]
+            outs = [ca.densify(o) for o in fn.call(ins)]
+            self.function = ca.Function(fn.name() + "_dense", ins, outs)
         self._in = [np.zeros(fn.nnz_in(k)) for k in range(fn.n_in())]
         shapes = [fn.size_out(k) for k in range(fn.n_out())]
         self._shapes = [(r,) if c == 1 else (r, c) for r, c in shapes]
         self._out = [np.zeros(r * c) for r, c in shapes]
+        # each output buffer in its CasADi shape (column-major views, no copy)
+        self._views = [o.reshape(shape, order="F") for o, shape in zip(self._out, self._shapes)]
         self._buf, self._eval = self.function.buffer()
         # (casadi's stubs declare a size argument that the Python binding does not take)
         for k, a in enumerate(self._in):
@@ -102,7 +107,7 @@ class NumericFunction:
             else:
                 dst[:] = np.ravel(a, order="F")
         self._eval()
-        return tuple(o.reshape(shape, order="F").copy() for o, shape in zip(self._out, self._shapes))
+        return tuple([v.copy() for v in self._views])
 
     def __call__(self, *args: ArrayLike) -> FloatArray:
         """Evaluate a single-output function; use :meth:`call_all` for several outputs."""

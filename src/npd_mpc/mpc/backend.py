@@ -63,7 +63,13 @@ class SolveResult:
     t_linearise: float
     t_solve: float
     detail: str = ""
-    active_pairs: list[str] = field(default_factory=list)
+    #: the clearance rows of the solve, which name :attr:`active_pairs` when first read
+    pair_rows: ClearanceRows | None = field(default=None, repr=False)
+
+    @property
+    def active_pairs(self) -> list[str]:
+        """The pairs with active clearance rows (labels, sorted)."""
+        return [] if self.pair_rows is None else self.pair_rows.pair_names()
 
     @property
     def ok(self) -> bool:
@@ -243,7 +249,6 @@ class Backend(ABC):
             )
         zz, uu, ss = lay.split(w_best)
         min_pred = rows.min_predicted(zz)
-        labels = sorted({lab for stage in rows.labels for lab in stage})
         return SolveResult(
             status=status,
             z=zz.copy(),
@@ -258,6 +263,6 @@ class Backend(ABC):
             t_linearise=timing["linearise"],
             t_solve=timing["solve"],
             detail=detail,
-            active_pairs=labels,
+            pair_rows=rows,
         )
 

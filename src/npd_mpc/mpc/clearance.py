@@ -138,6 +138,7 @@ class ClearanceModel:
             # obstacle bounding circles at t = 0 and their velocities (moving ones translate)
             circ0 = np.array(self._obstacle_circles_at(0.0), dtype=float).reshape(-1, 5)
             self._circ0 = circ0
+            self._circ_static_all: FloatArray | None = None  # circ0 broadcast over the stages
             self._circ_vel = np.array([o.velocity for o in world.obstacles],
                                       dtype=float).reshape(-1, 2)
 
@@ -195,7 +196,10 @@ class ClearanceModel:
         translated by velocity * t (their shapes only translate)."""
         c0 = self._circ0
         if self._static_circles is not None:
-            return np.broadcast_to(c0, (len(times),) + c0.shape)
+            hit = self._circ_static_all
+            if hit is None or hit.shape[0] != len(times):
+                hit = self._circ_static_all = np.broadcast_to(c0, (len(times),) + c0.shape)
+            return hit
         out = np.repeat(c0[None], len(times), axis=0)
         out[:, :, 0:2] += self._circ_vel[None] * np.asarray(times, dtype=float)[:, None, None]
         return out
@@ -310,7 +314,6 @@ class ClearanceModel:
         r = self.rows_per_stage
         out = ClearanceRows(np.full((h, r), np.inf), np.zeros((h, r, n_z)),
                             np.zeros((h, r), dtype=bool), self.theta)
-        out.labels = [[] for _ in range(h)]
         out.point = np.array(zz, dtype=float, order="C")
         out.offset = np.zeros((h, r))
         if self.world is None:
@@ -341,8 +344,6 @@ class ClearanceModel:
         stage_c, stage_g, stage_l, stage_k = self._stack(cands)  # type: ignore[arg-type]
         nd = len(self._disc_pairs[1]) if self._disc_pairs is not None else 0
         if self._arrays is not None:
-            from ..geometry import compiled
-
             sel = np.full((h, r), -1, dtype=np.int64)
             disc_d = outs[-2].T if nd else np.zeros((h, 0))
             disc_g = outs[-1].reshape(nd, h, n_z) if nd else np.zeros((0, h, n_z))
@@ -350,7 +351,8 @@ class ClearanceModel:
                 stage_c, stage_g, stage_l, stage_k, np.ascontiguousarray(disc_d), disc_g,
                 self._disc_codes if nd else np.zeros(0, np.int64), self.cutoff, out.point,
                 self.k_pairs, self.midpoints, out.distance, out.grad, out.offset, out.active, sel)
-            self._labels_from(out, sel)
+            out.label_codes = sel
+            out.label_table = self._label_table(int(sel.max()))
             return out
         if nd:
             # platform discs for every stage point (never reused), after each stage's pairs
@@ -402,19 +404,6 @@ class ClearanceModel:
                 self.reused += 1
                 cands[k] = cand
         return cands
-
-    def _labels_from(self, out: ClearanceRows, sel: np.ndarray) -> None:
-        """Labels of the selected pair codes ``sel`` (H, R; -1 none; midpoint rows after the
-        first K columns)."""
-        act = sel >= 0
-        if not act.any():
-            return
-        tab, off = self._label_table(int(sel.max()))
-        flat = tab[(sel + off)[act]].tolist()
-        ends = np.cumsum(act.sum(axis=1)).tolist()
-        for k, (a, b) in enumerate(zip([0] + ends[:-1], ends)):
-            if b > a:
-                out.labels[k] += flat[a:b]
 
     def _label_table(self, top: int) -> tuple[np.ndarray, np.ndarray]:
         """(labels of the pair codes 0..L-1 then their midpoint labels, as an object array;
@@ -482,8 +471,6 @@ class ClearanceModel:
         """:meth:`_query` of the stage points ``todo`` in one compiled call
         (:func:`~npd_mpc.geometry.compiled.stage_pairs`; ``outs``: the stage function's values at
         every stage point, :meth:`_stage_map`)."""
-        from ..geometry import compiled
-
         w = self._arrays
         assert w is not None
         h = pts.shape[0]

@@ -22,7 +22,7 @@ import copy
 import math
 import time
 from collections.abc import Generator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -647,8 +647,7 @@ class MpcController(Controller):
         assert pr is not None and c.result is not None
         self.prediction = MpcPrediction(
             t=t + pr.stage_times, z=c.result.z, u=c.result.u,  # type: ignore[arg-type]
-            route=c.label, active_pairs=list(c.result.active_pairs),
-            min_clearance=c.result.min_predicted_clearance,
+            route=c.label, min_clearance=c.result.min_predicted_clearance, result=c.result,
         )
 
     def info(self) -> dict[str, Any]:
@@ -706,8 +705,14 @@ class MpcPrediction:
     z: FloatArray
     u: FloatArray
     route: str
-    active_pairs: list[str]
     min_clearance: float
+    #: the solve the plan comes from (names :attr:`active_pairs` when they are first read)
+    result: SolveResult | None = field(default=None, repr=False)
+
+    @property
+    def active_pairs(self) -> list[str]:
+        """The pairs with active clearance rows in the plan's solve (labels, sorted)."""
+        return [] if self.result is None else self.result.active_pairs
 
 
 _SINGULAR_X = 1e-3  # [m] |X_i| below which the object modes are singular at the start

@@ -91,6 +91,7 @@ class OsqpBackend(Backend):
         self._pattern_of: tuple[np.ndarray, ...] = ()
         self._x: FloatArray | None = None
         self._y: FloatArray | None = None
+        self._shift_perms: dict[int | bytes, np.ndarray] = {}
         s = problem.settings
         self.time_limit = qp_time_limit(s, candidates) if realtime else 1e10
         self.options = {
@@ -136,9 +137,19 @@ class OsqpBackend(Backend):
         (after the plan was shifted; see :func:`~npd_mpc.mpc.backend.stage_index`)."""
         if self._y is None or (np.ndim(m) == 0 and int(m) <= 0):
             return
+        key = int(m) if np.ndim(m) == 0 else np.asarray(m, dtype=np.int64).tobytes()
+        perm = self._shift_perms.get(key)
+        if perm is None or perm.size != self._y.size:
+            if len(self._shift_perms) > 64:
+                self._shift_perms.clear()
+            perm = self._shift_perms[key] = self._shift_perm(m, self._y.size)
+        self._y = self._y[perm]
+
+    def _shift_perm(self, m: int | np.ndarray, size: int) -> np.ndarray:
+        """The gather index of :meth:`shift_duals` (each row block's stages taken from the old
+        stages of :func:`~npd_mpc.mpc.backend.stage_index`), over the ``size`` rows."""
         pr = self.problem
         lay = pr.layout
-        y = self._y
         h = lay.horizon
         blocks = pr.row_blocks
         box = blocks["box"].start
@@ -152,9 +163,11 @@ class OsqpBackend(Backend):
             (blocks["clearance"].start, h, lay.k_pairs),
         ]
         index = {stages: stage_index(m, stages, h) for stages in (h, h + 1)}
+        perm = np.arange(size)
         for start, stages, per in segs:
-            seg = y[start : start + stages * per].reshape(stages, per)
-            seg[:] = seg[index[stages]]
+            perm[start : start + stages * per] = (
+                start + (index[stages][:, None] * per + np.arange(per)[None, :]).ravel())
+        return perm
 
     # ------------------------------------------------------------------ the QP
     def _load(self, qp: QpData) -> None:

@@ -140,18 +140,50 @@ class ClearanceRows:
     Row j of block k constrains the linearised distance at ``theta[j] z_k + (1 - theta[j])
     z_{k+1}``: theta = 0 for the stage point z_{k+1}, 0.5 for the midpoint.
     ``distance`` (H, R) [m] at the linearisation point, ``grad`` (H, R, n_z) d(distance)/dz,
-    ``active`` (H, R) bool (inactive rows are padding). ``labels`` names the pairs (for logs);
-    ``point`` (H+1, n_z) the trajectory the rows were linearised at, or ``offset`` (H, R) the
-    constants c of rows ``distance ~ c + grad^T zmix`` when rows come from different points.
+    ``active`` (H, R) bool (inactive rows are padding). :attr:`labels` names the pairs of each
+    block's active rows (for logs); ``point`` (H+1, n_z) the trajectory the rows were linearised
+    at, or ``offset`` (H, R) the constants c of rows ``distance ~ c + grad^T zmix`` when rows
+    come from different points. ``label_codes`` (H, R; -1 for none) with ``label_table`` (names
+    as an object array, and per column the offset into it) name the rows lazily: the names are
+    made only when read (a closed-loop step reads only :meth:`pair_names`).
     """
 
     distance: FloatArray
     grad: FloatArray
     active: np.ndarray
     theta: FloatArray
-    labels: list[list[str]] = field(default_factory=list)
     point: FloatArray | None = None
     offset: FloatArray | None = None
+    label_codes: np.ndarray | None = None
+    label_table: tuple[np.ndarray, np.ndarray] | None = None
+    _labels: list[list[str]] | None = field(default=None, repr=False)
+
+    @property
+    def labels(self) -> list[list[str]]:
+        """Per row block, the labels of its active rows in column order."""
+        if self._labels is None:
+            self._labels = [[] for _ in range(self.distance.shape[0])]
+            codes = self.label_codes
+            if codes is not None and self.label_table is not None and np.any(codes >= 0):
+                tab, off = self.label_table
+                act = codes >= 0
+                flat = tab[(codes + off)[act]].tolist()
+                ends = np.cumsum(act.sum(axis=1)).tolist()
+                for k, (a, b) in enumerate(zip([0] + ends[:-1], ends)):
+                    self._labels[k] += flat[a:b]
+        return self._labels
+
+    @labels.setter
+    def labels(self, value: list[list[str]]) -> None:
+        self._labels = value
+
+    def pair_names(self) -> list[str]:
+        """The distinct labels of every block's active rows, sorted."""
+        codes = self.label_codes
+        if self._labels is None and codes is not None and self.label_table is not None:
+            tab, off = self.label_table
+            return sorted(tab[np.unique((codes + off)[codes >= 0])].tolist())
+        return sorted({lab for stage in self.labels for lab in stage})
 
     @classmethod
     def empty(cls, horizon: int, rows: int, n_z: int, theta: ArrayLike | None = None) -> ClearanceRows:
@@ -187,20 +219,14 @@ class ClearanceRows:
 
     def min_predicted(self, zz: FloatArray) -> float:
         """Smallest linearised distance [m] of the active rows at states zz (H+1, n_z): the
-        minimum of :meth:`predicted` over the active rows (inf if none), computed for those
-        rows only."""
-        k, r = np.nonzero(self.active)
-        if not k.size:
+        minimum of :meth:`predicted` over the active rows (inf if none)."""
+        if not self.active.any():
             return math.inf
-        th = self.theta[r][:, None]
-        g = self.grad[k, r]
-        mixed = th * zz[k] + (1.0 - th) * zz[k + 1]
-        if self.offset is not None:
-            c = self.offset[k, r]
-        else:
-            base = zz if self.point is None else self.point
-            c = self.distance[k, r] - np.einsum("pn,pn->p", g, th * base[k] + (1.0 - th) * base[k + 1])
-        return float(np.min(c + np.einsum("pn,pn->p", g, mixed)))
+        # grad^T z_k and grad^T z_{k+1} of every row: two batched products
+        at_k = np.matmul(self.grad, zz[:-1, :, None])[..., 0]
+        at_next = np.matmul(self.grad, zz[1:, :, None])[..., 0]
+        val = self.constant(zz) + self.theta * at_k + (1.0 - self.theta) * at_next
+        return float(val[self.active].min())
 
     @property
     def min_distance(self) -> float:
@@ -581,8 +607,12 @@ class MpcProblem:
     def _state_weights(self) -> FloatArray:
         """Integral weight of each stage point z_1..z_H (that of the stage leading to it), with
         the terminal multiplier on the last one, (H,)."""
-        w = self.omega.copy()
-        w[-1] *= self.settings.w_terminal
+        w = self.__dict__.get("_ws")
+        if w is None:
+            w = self.omega.copy()
+            w[-1] *= self.settings.w_terminal
+            w.flags.writeable = False
+            self._ws = w
         return w
 
     def _diag_and_xy(self, ref: Reference) -> tuple[FloatArray, FloatArray]:
@@ -645,8 +675,8 @@ class MpcProblem:
         uu[0, :] -= 2.0 * s.w_rate * np.asarray(ref.u_prev)
         zz = q[: lay.u0].reshape(h + 1, lay.n_z)
         ws = self._state_weights()
-        phi = np.broadcast_to(np.asarray(ref.phi_ref, dtype=float), (h, n))
-        zz[1:, 2 + 3 * np.arange(n)] -= 2.0 * s.w_heading * ws[:, None] * phi
+        phi = np.asarray(ref.phi_ref, dtype=float)  # (N,) or (H, N): broadcast by the product
+        zz[1:, 2 : 2 + 3 * n : 3] -= 2.0 * s.w_heading * ws[:, None] * phi
         if ref.goal is not None and s.w_goal > 0:
             zz[1:, :2] -= 2.0 * s.w_goal * self.omega[:, None] * np.asarray(ref.goal)[1:]
         if ref.track is not None and ref.track_weight is not None:
@@ -666,7 +696,9 @@ class MpcProblem:
         c = s.w_track * float(np.sum(self.omega[:, None] * np.asarray(ref.v_ref) ** 2))
         c += s.w_rate * float(np.sum(np.asarray(ref.u_prev) ** 2))
         ws = self._state_weights()
-        phi = np.broadcast_to(np.asarray(ref.phi_ref, dtype=float), (h, n))
+        phi = np.asarray(ref.phi_ref, dtype=float)  # (N,) or (H, N): broadcast by the product
+        if phi.shape not in ((n,), (h, n)):
+            phi = np.broadcast_to(phi, (h, n))
         c += s.w_heading * float(np.sum(ws[:, None] * phi**2))
         if ref.goal is not None and s.w_goal > 0:
             c += s.w_goal * float(np.sum(self.omega[:, None] * np.asarray(ref.goal)[1:] ** 2))
@@ -801,10 +833,10 @@ class MpcProblem:
         arm behind its platform, X_i < 0, which travels backwards as in the thesis's swing)."""
         z0 = np.asarray(z0, dtype=float)
         v = np.asarray(velocity, dtype=float).reshape(2)
-        speed = float(np.hypot(*v))
+        speed = math.hypot(v[0], v[1])
         h = self.horizon
         if goal is None:
-            v_ref = np.tile(v, (h, 1))
+            v_ref = np.repeat(v[None, :], h, axis=0)
             goal_path = None
         else:
             g = np.asarray(goal, dtype=float).reshape(2)
