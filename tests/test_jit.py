@@ -166,3 +166,28 @@ def test_the_cache_keeps_the_newest_libraries(fresh, monkeypatch) -> None:
         os.utime(new, (stamp, stamp))
         made.append(new)
     assert set(fresh.glob("*.so")) == set(made[1:]) and jit.status()["compiled"] == 3
+
+
+def test_numeric_function_takes_every_array_layout_and_returns_fresh_arrays() -> None:
+    """NumericFunction fills matrix inputs through column-major views of its buffers: a C-order
+    array, its transpose's transpose (not contiguous), a Fortran-order one, a flat column-major
+    vector and a list give CasADi's own numbers (exactly: the same evaluation); a sparse output
+    is densified; returned arrays are not overwritten by the next call."""
+    x = ca.SX.sym("x", 3, 4)
+    y = ca.SX.sym("y", 2)
+    f = ca.Function("f", [x, y], [ca.mtimes(x.T, ca.vertcat(y, 1.0)),
+                                  ca.jacobian(ca.vec(x) * y[1], y), x * 2.0])
+    nf = NumericFunction(f)
+    rng = np.random.default_rng(0)
+    xv = rng.standard_normal((3, 4))
+    yv = rng.standard_normal(2)
+    want = [np.asarray(o) for o in f(xv, yv)]
+    for arg in (xv, np.ascontiguousarray(xv.T).T, np.asfortranarray(xv), xv.ravel(order="F"),
+                xv.tolist()):
+        got = nf.call_all(arg, yv)
+        assert got[0].shape == (4,) and got[1].shape == (12, 2) and got[2].shape == (3, 4)
+        for g, w in zip(got, want):
+            assert np.array_equal(g, w.reshape(g.shape))
+    first = nf.call_all(xv, yv)
+    nf.call_all(-xv, yv)
+    assert np.array_equal(first[2], 2.0 * xv)

@@ -87,6 +87,9 @@ class NumericFunction:
             outs = [ca.densify(o) for o in fn.call(ins)]
             self.function = ca.Function(fn.name() + "_dense", ins, outs)
         self._in = [np.zeros(fn.nnz_in(k)) for k in range(fn.n_in())]
+        # dense matrix inputs as column-major views of their buffers (filled without a copy)
+        self._in_views = [a.reshape(fn.size_in(k), order="F") if fn.sparsity_in(k).is_dense()
+                          and fn.size_in(k)[1] > 1 else None for k, a in enumerate(self._in)]
         shapes = [fn.size_out(k) for k in range(fn.n_out())]
         self._shapes = [(r,) if c == 1 else (r, c) for r, c in shapes]
         self._out = [np.zeros(r * c) for r, c in shapes]
@@ -101,11 +104,15 @@ class NumericFunction:
 
     def call_all(self, *args: ArrayLike) -> tuple[FloatArray, ...]:
         """Evaluate and return every output (fresh arrays), in the function's output order."""
-        for dst, a in zip(self._in, args):
-            if type(a) is np.ndarray and a.ndim == 1:  # the hot path: skip np.ravel's overhead
-                dst[:] = a
-            else:
-                dst[:] = np.ravel(a, order="F")
+        for dst, view, a in zip(self._in, self._in_views, args):
+            if type(a) is np.ndarray:  # the hot paths: skip np.ravel's overhead
+                if a.ndim == 1:
+                    dst[:] = a
+                    continue
+                if view is not None and a.shape == view.shape:
+                    view[...] = a
+                    continue
+            dst[:] = np.ravel(a, order="F")
         self._eval()
         return tuple([v.copy() for v in self._views])
 

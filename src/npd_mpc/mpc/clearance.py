@@ -434,7 +434,8 @@ class ClearanceModel:
             if self._disc_radii is not None:
                 d = self._disc_expr(q)
                 outs += [d, ca.jacobian(d, z)]
-            stage = ca.Function("clearance_stage", [z], outs)
+            # dense outputs: no densifying MX layer around the compiled map
+            stage = ca.Function("clearance_stage", [z], [ca.densify(o) for o in outs])
             fn = self._maps[key] = NumericFunction(jit.compiled(stage.map(h)))
         return fn
 
