@@ -302,7 +302,7 @@ class Team:
                 f"q must have 5N = {self.n_q} entries [x, y, phi, alpha, beta] per robot for "
                 f"N = {self.n_robots}, got shape {arr.shape}"
             )
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():
             k = int(np.argwhere(~np.isfinite(arr))[0, 0])
             raise ConfigurationError(
                 f"q has a non-finite entry {arr[k]} at index {k} (robot {k // DOF_PER_ROBOT + 1}, "

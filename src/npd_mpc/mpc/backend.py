@@ -225,7 +225,7 @@ class Backend(ABC):
                 break
             w_best = sub.w
             zz, uu, _ = lay.split(sub.w)
-            step = max(float(np.max(np.abs(zz - zbar))), float(np.max(np.abs(uu - ubar))))
+            step = max(float(np.abs(zz - zbar).max()), float(np.abs(uu - ubar).max()))
             zbar, ubar = zz.copy(), uu.copy()
             if callback is not None:
                 callback(sqp, step)
@@ -257,7 +257,7 @@ class Backend(ABC):
             sqp_iterations=sqp,
             cost=pr.cost(w_best, ref),
             violation=violation,
-            slack=float(np.max(ss, initial=0.0)),
+            slack=float(ss.max(initial=0.0)),
             min_predicted_clearance=min_pred,
             t_clearance=timing["clearance"],
             t_linearise=timing["linearise"],

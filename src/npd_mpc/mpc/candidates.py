@@ -80,7 +80,7 @@ def problem_shift(problem: MpcProblem, elapsed: float) -> np.ndarray:
     contains the new stage's start (clamped to the last one), (H,) ints."""
     starts = problem.stage_times[:-1] + elapsed
     idx = np.searchsorted(problem.stage_times, starts + 1e-9, side="right") - 1
-    return np.clip(idx, 0, problem.horizon - 1)
+    return np.minimum(np.maximum(idx, 0), problem.horizon - 1)
 
 
 def planned_progress(problem: MpcProblem, u: FloatArray, v_ref: FloatArray) -> float:

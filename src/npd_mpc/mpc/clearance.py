@@ -215,7 +215,7 @@ class ClearanceModel:
         ref = np.concatenate([zz[:, :2], qq], axis=1)[:, cols]  # (M, 2, B) reference points
         circ = self._circles_all(times)  # (M, O, 5)
         d = np.hypot(ref[:, None, 0, :] - circ[:, :, 0:1], ref[:, None, 1, :] - circ[:, :, 1:2])
-        return np.any(d < thr, axis=(1, 2))
+        return np.asarray((d < thr).any(axis=(1, 2)))
 
     @cached_property
     def _near_tables(self) -> tuple[np.ndarray, FloatArray]:
@@ -397,7 +397,7 @@ class ClearanceModel:
         if not hits:
             return cands
         ks = [k for k, _ in hits]
-        moved = np.max(np.abs(pts[ks] - np.array([hit[0] for _, hit in hits])), axis=1)
+        moved = np.abs(pts[ks] - np.array([hit[0] for _, hit in hits])).max(axis=1)
         for (k, (zp, cand, age)), dz in zip(hits, moved.tolist()):
             if dz <= self.reuse_radius:
                 self._cache[keys[k]] = (zp, cand, age + 1)

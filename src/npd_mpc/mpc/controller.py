@@ -385,7 +385,7 @@ class MpcController(Controller):
             shift(problem_shift(pr, t - c.plan_t))
         try:
             zbar = pr.rollout(z, ubar)
-            if not np.all(np.isfinite(zbar)):
+            if not np.isfinite(zbar).all():
                 raise FloatingPointError("non-finite rollout")
             iters = s.ipopt_outer if self.solver == "ipopt" else s.sqp_iterations
             if phased:

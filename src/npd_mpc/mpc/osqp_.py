@@ -272,7 +272,7 @@ class OsqpBackend(Backend):
             ok = math.isfinite(prim) and prim <= self.accept_residual
             status = "inaccurate" if ok else "failed"
         w = None
-        if status in ("solved", "inaccurate") and x is not None and np.all(np.isfinite(x)):
+        if status in ("solved", "inaccurate") and x is not None and np.isfinite(x).all():
             w = np.array(x, dtype=float)
             self._x = w
             self._y = np.array(y, dtype=float)
@@ -316,7 +316,8 @@ class OsqpBackend(Backend):
             timing["solve"] += time.perf_counter() - t
             yield
             t = time.perf_counter()
-            status, w, iters, prim, detail = self._iterate(qp, pr.layout.join(zbar, ubar))
+            status, w, iters, prim, detail = self._iterate(
+                qp, qp.w_bar if qp.w_bar is not None else pr.layout.join(zbar, ubar))
         except Exception as e:  # OSQP raises ValueError on non-finite data
             timing["solve"] += time.perf_counter() - t
             self.reset()

@@ -100,8 +100,12 @@ class Layout:
 
     def join(self, zz: FloatArray, uu: FloatArray, ss: FloatArray | None = None) -> FloatArray:
         """Stack (Z, U, S) into w (slacks zero when omitted)."""
-        s = np.zeros(self.horizon * self.k_pairs) if ss is None else np.ravel(ss)
-        return np.concatenate([np.ravel(zz), np.ravel(uu), s])
+        w = np.zeros(self.n_w)
+        w[: self.u0] = zz.ravel() if type(zz) is np.ndarray else np.ravel(zz)
+        w[self.u0 : self.s0] = uu.ravel() if type(uu) is np.ndarray else np.ravel(uu)
+        if ss is not None:
+            w[self.s0 :] = np.ravel(ss)
+        return w
 
 
 @dataclass
@@ -164,7 +168,7 @@ class ClearanceRows:
         if self._labels is None:
             self._labels = [[] for _ in range(self.distance.shape[0])]
             codes = self.label_codes
-            if codes is not None and self.label_table is not None and np.any(codes >= 0):
+            if codes is not None and self.label_table is not None and (codes >= 0).any():
                 tab, off = self.label_table
                 act = codes >= 0
                 flat = tab[(codes + off)[act]].tolist()
@@ -244,6 +248,8 @@ class QpData:
     l: FloatArray  # noqa: E741 - OSQP's name for the lower bounds
     u: FloatArray
     row_blocks: dict[str, slice]
+    #: the linearisation point as a decision vector (slacks zero), when the QP has one
+    w_bar: FloatArray | None = None
 
 
 class _Pattern:
@@ -533,7 +539,7 @@ class MpcProblem:
     def _check_theta(self, clear: ClearanceRows) -> np.ndarray:
         """The midpoint slots (theta > 0 allowed there only), after checking ``clear``."""
         mid = self.row_theta > 0
-        if clear.theta.shape != self.row_theta.shape or np.any(clear.theta[~mid] != 0.0):
+        if clear.theta.shape != self.row_theta.shape or (clear.theta[~mid] != 0.0).any():
             raise ValueError(
                 f"clearance rows with theta {clear.theta.tolist()} do not fit this problem's "
                 f"rows (theta may be > 0 only where it is {self.row_theta.tolist()}: the "
@@ -693,13 +699,13 @@ class MpcProblem:
     def cost_constant(self, ref: Reference) -> float:
         """Constant part of the cost (so that :meth:`cost` is the full stage sum)."""
         s, n, h = self.settings, self.n, self.horizon
-        c = s.w_track * float(np.sum(self.omega[:, None] * np.asarray(ref.v_ref) ** 2))
-        c += s.w_rate * float(np.sum(np.asarray(ref.u_prev) ** 2))
+        c = s.w_track * float((self.omega[:, None] * np.asarray(ref.v_ref) ** 2).sum())
+        c += s.w_rate * float((np.asarray(ref.u_prev) ** 2).sum())
         ws = self._state_weights()
         phi = np.asarray(ref.phi_ref, dtype=float)  # (N,) or (H, N): broadcast by the product
         if phi.shape not in ((n,), (h, n)):
             phi = np.broadcast_to(phi, (h, n))
-        c += s.w_heading * float(np.sum(ws[:, None] * phi**2))
+        c += s.w_heading * float((ws[:, None] * phi**2).sum())
         if ref.goal is not None and s.w_goal > 0:
             c += s.w_goal * float(np.sum(self.omega[:, None] * np.asarray(ref.goal)[1:] ** 2))
         if ref.track is not None and ref.track_weight is not None:
@@ -782,8 +788,9 @@ class MpcProblem:
         p_cost, q_cost = self._cost_terms(ref)
         p_mat = _with_data(p_cost, p_cost.data + self._prox_data) if _has_guidance(ref) \
             else self.P_qp
-        qv = q_cost - self.prox * self.layout.join(zbar, ubar)
-        return QpData(p_mat, qv, a_mat, lo, hi, self.row_blocks)
+        w_bar = self.layout.join(zbar, ubar)
+        qv = q_cost - self.prox * w_bar
+        return QpData(p_mat, qv, a_mat, lo, hi, self.row_blocks, w_bar)
 
     def qp_bounds(
         self, z0: ArrayLike, zbar: FloatArray, ubar: FloatArray, ref: Reference,
