@@ -185,3 +185,45 @@ def test_a_switch_won_by_a_comparison_applies_at_the_next_solve(monkeypatch) -> 
     switch = next(s for s in ctrl.route_log.switches if s["from"] == victim)
     assert switch["to"] == new and math.isclose(switch["t"], spy.times[k + 1], abs_tol=1e-6)
     assert "faster by" in switch["why"]
+
+
+def test_comparisons_are_solved_towards_the_same_goal_as_the_active_candidate(monkeypatch) -> None:
+    """With a goal, a candidate solved only for comparison gets the step's target like the
+    active one (its reference must head for the same goal, or its score compares unlike
+    plans): every solve started in a control call receives that call's target."""
+    sc = _scenario(tall=True)
+    data = sc.model_dump(mode="json", exclude_none=True)
+    data["command"] = {"velocity": data["command"]["velocity"], "goal": [9.0, 0.0]}
+    sc = Scenario.model_validate(data)
+    seen: list[tuple[int, bool, Any]] = []
+    calls = {"k": 0}
+    orig = MpcController._solve_phases
+
+    def spy(self, c, z, t, target, phased=True):
+        seen.append((calls["k"], c is self.active and not phased, target))
+        return orig(self, c, z, t, target, phased)
+
+    monkeypatch.setattr(MpcController, "_solve_phases", spy)
+    ctrl = build_mpc_controller(sc, "osqp")
+    orig_call = ctrl.__call__
+
+    class _Counting:
+        def reset(self, t0, q0):
+            ctrl.reset(t0, q0)
+
+        def __call__(self, t, q):
+            calls["k"] += 1
+            return orig_call(t, q)
+
+        def __getattr__(self, name):
+            return getattr(ctrl, name)
+
+    _run(sc, _Counting(), 3.0)
+    compared = [(k, tg) for k, active, tg in seen if not active]
+    assert compared, "no comparison was started"
+    per_call: dict[int, list[Any]] = defaultdict(list)
+    for k, _, tg in seen:
+        per_call[k].append(tg)
+    for k, targets in per_call.items():
+        assert all(tg is not None for tg in targets), k
+        assert all(np.array_equal(tg, targets[0]) for tg in targets), k
