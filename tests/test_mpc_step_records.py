@@ -391,3 +391,35 @@ def test_with_no_usable_plan_the_stall_check_reads_the_active_routes_speed(monke
     assert res.info[5]["route"] == ctrl.candidates[0].label != res.info[9]["route"]
     assert ctrl.active is not ctrl.candidates[0]
     assert res.status == "stopped" and ctrl.safe_stop_reason.startswith("path blocked")
+
+
+def test_a_switch_chosen_among_fresh_solves_is_applied_at_once(monkeypatch) -> None:
+    """bench-standard, guided, ``switch_confirm = 1``: at call 8 every candidate's plan is made
+    unusable (a fallback step); at call 9 every candidate is solved afresh (the active one was
+    not usable), the active one is usable again but scored far worse, so another is chosen.
+    That choice was solved in this very step: its plan is applied now (a switch is deferred only
+    when it was won by a comparison that started in an earlier step), and the step records it."""
+    orig = MpcController._solve_phases
+    state = {"k": -1, "victim": ""}
+
+    def rigged(self, c, z, t, target, phased=True):
+        yield from orig(self, c, z, t, target, phased)
+        if state["k"] == 8:
+            c.usable, c.score = False, math.inf
+        elif state["k"] == 9 and c.label == state["victim"]:
+            c.score += 1e3  # usable, but far behind every other candidate
+
+    def before(k):
+        state["k"] = k
+        if k == 8:
+            state["victim"] = rec.ctrl.active.label
+
+    monkeypatch.setattr(MpcController, "_solve_phases", rigged)
+    sc = _with(load_scenario("bench-standard"), switch_confirm=1, **UNHURRIED)
+    rec = _Recorder(build_mpc_controller(sc, "osqp"), before=before)
+    res = _run(sc, rec, duration=1.2)
+    info = res.info
+    assert state["victim"] and info[8]["mode"] != "plan"
+    assert info[9]["candidates_solved"] == len(rec.ctrl.candidates) > 1
+    assert info[9]["mode"] == "plan" and info[9]["route"] != state["victim"]
+    assert rec.predictions[9].route == info[9]["route"]
