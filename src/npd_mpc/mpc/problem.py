@@ -162,31 +162,36 @@ class ClearanceRows:
     label_table: tuple[np.ndarray, np.ndarray] | None = None
     _labels: list[list[str]] | None = field(default=None, repr=False)
 
+    def _coded(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """(name table, table index of each coded row in row-major order, (H, R) coded mask),
+        or None when the rows carry no codes."""
+        codes, table = self.label_codes, self.label_table
+        if codes is None or table is None:
+            return None
+        tab, off = table
+        act = codes >= 0
+        return tab, (codes + off)[act], act
+
     @property
     def labels(self) -> list[list[str]]:
         """Per row block, the labels of its active rows in column order."""
         if self._labels is None:
             self._labels = [[] for _ in range(self.distance.shape[0])]
-            codes = self.label_codes
-            if codes is not None and self.label_table is not None and (codes >= 0).any():
-                tab, off = self.label_table
-                act = codes >= 0
-                flat = tab[(codes + off)[act]].tolist()
+            coded = self._coded()
+            if coded is not None and coded[1].size:
+                tab, idx, act = coded
+                flat = tab[idx].tolist()
                 ends = np.cumsum(act.sum(axis=1)).tolist()
                 for k, (a, b) in enumerate(zip([0] + ends[:-1], ends)):
                     self._labels[k] += flat[a:b]
         return self._labels
 
-    @labels.setter
-    def labels(self, value: list[list[str]]) -> None:
-        self._labels = value
-
     def pair_names(self) -> list[str]:
         """The distinct labels of every block's active rows, sorted."""
-        codes = self.label_codes
-        if self._labels is None and codes is not None and self.label_table is not None:
-            tab, off = self.label_table
-            return sorted(tab[np.unique((codes + off)[codes >= 0])].tolist())
+        coded = self._coded() if self._labels is None else None
+        if coded is not None:
+            tab, idx, _ = coded
+            return sorted(tab[np.unique(idx)].tolist())
         return sorted({lab for stage in self.labels for lab in stage})
 
     @classmethod
