@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -38,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _report import machine, publish
 
 from npd_mpc.mpc import MpcSettings
 from npd_mpc.mpc.controller import MpcController, make_backend
@@ -251,13 +251,8 @@ def main(argv: list[str] | None = None) -> int:
                          f"{med['rti']:.2f} | {med['osqp'] / med['own']:.2f} | "
                          f"{med['rti'] / med['own']:.2f} |")
             print(lines[-1], flush=True)
-    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-               f"{platform.system()} {platform.release()}, Python {platform.python_version()}")
-    out = "\n".join(["# acados yardstick (bench-standard, stage-point rows)", "",
-                     f"Machine: {machine}", "", *lines]) + "\n"
-    print(out)
-    if args.out:
-        Path(args.out).write_text(out)
+    publish(["# acados yardstick (bench-standard, stage-point rows)", "",
+             f"Machine: {machine()}", "", *lines], args.out)
     return 0
 
 

@@ -16,14 +16,13 @@ medians. Both paths give the same rows (tests/test_compiled_clearance.py).
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _report import command, load_average, machine, publish
 
 from npd_mpc.mpc import MpcSettings
 from npd_mpc.mpc.clearance import ClearanceModel
@@ -92,17 +91,9 @@ def main(argv: list[str] | None = None) -> int:
                          f"{np.percentile(ms, 95):.3f} | {ms.max():.3f} | "
                          f"{ratio:.2f} |")
             print(lines[-1], flush=True)
-    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-               f"{platform.system()} {platform.release()}, Python {platform.python_version()}")
-    load = ", ".join(f"{v:.2f}" for v in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    cmd = "benchmarks/bench_clearance.py " + " ".join(argv if argv is not None else sys.argv[1:])
-    out = "\n".join(["# MPC clearance rows per call: compiled vs per-pair path", "",
-                     f"Machine: {machine}; load average at the end {load}; CPU time", "",
-                     f"Command: `.venv/bin/python {cmd.strip()}`", "", *lines]) + "\n"
-    print(out)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(out)
+    publish(["# MPC clearance rows per call: compiled vs per-pair path", "",
+             f"Machine: {machine()}; load average at the end {load_average()}; CPU time", "",
+             f"Command: `{command('bench_clearance.py', argv)}`", "", *lines], args.out)
     return 0
 
 

@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -39,6 +37,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+from _report import load_average, machine, publish
 
 from npd_mpc.mpc import MpcSettings
 from npd_mpc.mpc.controller import MpcController
@@ -281,11 +280,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.clock == "cpu":  # every step timer in this process reads time.perf_counter
         time.perf_counter = time.thread_time  # type: ignore[assignment]
     sc = load_scenario(args.scenario)
-    machine = f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, " \
-              f"{platform.system()} {platform.release()}, Python {platform.python_version()}"
-    load = "n/a" if not hasattr(os, "getloadavg") else ", ".join(f"{v:.2f}" for v in os.getloadavg())
-    machine += f"; load average at start {load}"
-    print(f"machine: {machine}")
+    host = f"{machine()}; load average at start {load_average()}"
+    print(f"machine: {host}")
     backends = list(args.backends)
     if "do-mpc" in backends:
         try:
@@ -303,7 +299,7 @@ def main(argv: list[str] | None = None) -> int:
     ref = next((r["median_ms"] for r in rows if r["backend"] == "do-mpc"), None)
     cmd = "benchmarks/bench_mpc.py " + " ".join(argv if argv is not None else sys.argv[1:])
     text = [f"# MPC benchmark ({sc.name}, {args.steps} closed-loop steps x {args.repeat} runs)",
-            "", f"Machine: {machine}; clock: {args.clock}", "",
+            "", f"Machine: {host}; clock: {args.clock}", "",
             f"Command: `.venv/bin/python {cmd.strip()}`", "", table(rows, ref), "",
             "Where a step goes (medians):", "", split_table(rows)]
     if args.scaling:
@@ -328,11 +324,7 @@ def main(argv: list[str] | None = None) -> int:
             if {"H=10", "H=20", "H=40"} <= med.keys():
                 text += ["", f"{b}: median step H = 10 -> 20 -> 40: x{med['H=20'] / med['H=10']:.2f}"
                          f", x{med['H=40'] / med['H=20']:.2f} per doubling"]
-    out = "\n".join(text) + "\n"
-    print(out)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(out)
+    publish(text, args.out)
     return 0
 
 

@@ -20,8 +20,6 @@ as their own time limit per QP; any solver is stopped after a QP that took longe
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 import warnings
@@ -29,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from _report import command, machine, publish
 
 from npd_mpc.mpc import MpcSettings
 from npd_mpc.mpc.controller import MpcController
@@ -168,20 +167,13 @@ def main(argv: list[str] | None = None) -> int:
                 break
         lines.append(figures(name + " (cold, defaults)", xs, ts, note))
         print(lines[-1], flush=True)
-    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-               f"{platform.system()} {platform.release()}, Python {platform.python_version()}")
-    cmd = "benchmarks/bench_qp.py " + " ".join(argv if argv is not None else sys.argv[1:])
     text = [f"# QP solvers on the MPC's QPs ({Path(args.scenario).stem}, {len(qps)} QPs, "
-            f"{lay.n_w} variables, {qps[0].A.shape[0]} rows)", "", f"Machine: {machine}", "",
-            f"Command: `.venv/bin/python {cmd.strip()}`", "",
+            f"{lay.n_w} variables, {qps[0].A.shape[0]} rows)", "", f"Machine: {machine()}", "",
+            f"Command: `{command('bench_qp.py', argv)}`", "",
             f"Reference: {ref_name} at 1e-10"
             + (f" (max difference to PIQP at 1e-10: {cross:.1e})" if cross is not None else ""),
             "", *lines]
-    out = "\n".join(text) + "\n"
-    print(out)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(out)
+    publish(text, args.out)
     return 0
 
 

@@ -30,8 +30,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import platform
 import sys
 import time
 from dataclasses import dataclass
@@ -41,6 +39,7 @@ from typing import Any
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from _report import command, machine, publish
 
 from npd_mpc import families
 from npd_mpc.mpc import MpcSettings, osqp_
@@ -215,14 +214,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{its.max()} | {hard_txt} | {np.median(ms):.2f} / {np.percentile(ms, 95):.2f} | "
             f"{du:.3f} | {viol * 1e3:.2f} | {slack * 1e3:.2f} ({slack_exact * 1e3:.2f}) |")
         print(lines[-1], flush=True)
-    machine = (f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, "
-               f"{platform.system()} {platform.release()}, Python {platform.python_version()}, "
-               f"OSQP {osqp.__version__}")
-    cmd = "benchmarks/osqp_settings.py " + " ".join(argv if argv is not None else sys.argv[1:])
     nnz = sp.csc_matrix(recs[0].qp.A).nnz
     text = [f"# OSQP settings replayed on {sc.name}'s QPs (plain MPC, {len(recs)} QPs, "
             f"{lay.n_w} variables, {recs[0].qp.A.shape[0]} rows, {nnz} nonzeros in A)", "",
-            f"Machine: {machine}", "", f"Command: `.venv/bin/python {cmd.strip()}`", "",
+            f"Machine: {machine()}, OSQP {osqp.__version__}", "",
+            f"Command: `{command('osqp_settings.py', argv)}`", "",
             f"Recorded in the loop: iterations median {np.median(rec_its):.0f}, max "
             f"{rec_its.max()}; {int(hard.sum())} hard QPs (more than twice the median). The "
             "loop's OSQP options: " + ", ".join(f"{k}={v}" for k, v in sorted(options.items())
@@ -230,11 +226,7 @@ def main(argv: list[str] | None = None) -> int:
             "", *lines, "",
             "An open-loop screen (see the module docstring): check a promising variant in "
             "closed loop."]
-    out = "\n".join(text) + "\n"
-    print(out)
-    if args.out:
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(out)
+    publish(text, args.out)
     return 0
 
 
