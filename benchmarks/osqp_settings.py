@@ -42,6 +42,7 @@ import scipy.sparse as sp
 from _report import command, machine, publish
 
 from npd_mpc import families
+from npd_mpc.errors import NpdMpcError
 from npd_mpc.mpc import MpcSettings, osqp_
 from npd_mpc.mpc.controller import MpcController
 from npd_mpc.scenario import Scenario, load_scenario
@@ -103,13 +104,16 @@ def record(sc: Scenario, steps: int | None) -> tuple[list[Recorded], dict[str, A
 
 
 def _value(text: str) -> Any:
+    """'true' / 'false', an integer or a float."""
     low = text.strip().lower()
     if low in ("true", "false"):
         return low == "true"
-    try:
-        return int(low)
-    except ValueError:
-        return float(low)
+    for kind in (int, float):
+        try:
+            return kind(low)
+        except ValueError:
+            pass
+    raise ValueError(f"{text!r} is not true, false or a number")
 
 
 def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
@@ -118,9 +122,12 @@ def parse_variant(spec: str) -> tuple[str, dict[str, Any]]:
     over: dict[str, Any] = {}
     for item in filter(None, (s.strip() for s in rest.split(","))):
         key, eq, val = item.partition("=")
-        if not eq:
-            raise SystemExit(f"--variant {spec!r}: write key=value pairs, e.g. alpha=1.4")
-        over[key.strip()] = _value(val)
+        try:
+            if not eq:
+                raise ValueError("write key=value pairs, e.g. alpha=1.4")
+            over[key.strip()] = _value(val)
+        except ValueError as e:
+            raise SystemExit(f"--variant {spec!r}: {e}") from None
     return name or spec, over
 
 
@@ -170,11 +177,16 @@ def main(argv: list[str] | None = None) -> int:
                     help="OSQP settings over the loop's (repeatable; default: a few)")
     ap.add_argument("--out", help="write the Markdown table here too")
     args = ap.parse_args(argv)
-    if args.family:
-        gen = families.generate(args.family, args.seed, args.index)
-        sc = Scenario.model_validate(gen.data).with_strategy("mpc-osqp")
-    else:
-        sc = load_scenario(args.scenario)
+    variants = [parse_variant(spec) for spec in args.variant or DEFAULT_VARIANTS]
+    try:
+        if args.family:
+            gen = families.generate(args.family, args.seed, args.index)
+            sc = Scenario.model_validate(gen.data).with_strategy("mpc-osqp")
+        else:
+            sc = load_scenario(args.scenario)
+    except NpdMpcError as e:
+        print(e, file=sys.stderr)
+        return 2
     recs, options, pr = record(sc, args.steps)
     if not recs:
         print("the run solved no QP", file=sys.stderr)
@@ -189,12 +201,11 @@ def main(argv: list[str] | None = None) -> int:
              "| CPU per solve: median / p95 [ms] | max abs(u_0 - exact) | max clearance-row "
              "violation [mm] | max slack [mm] (exact) |",
              "|---|---|---|---|---|---|---|---|---|"]
-    for spec in args.variant or DEFAULT_VARIANTS:
-        name, over = parse_variant(spec)
+    for name, over in variants:
         try:
             its, secs, sols, ok = replay(recs, {**options, **over})
         except (TypeError, ValueError) as e:  # an unknown or invalid OSQP setting
-            print(f"--variant {spec!r}: {e}", file=sys.stderr)
+            print(f"--variant {name}: {e}", file=sys.stderr)
             return 2
         # accuracy over the QPs this variant solved (to OSQP's tolerance or 10x it)
         kept = [(r, x, e) for r, x, e, k in zip(recs, sols, exact, ok) if k]
