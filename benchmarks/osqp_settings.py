@@ -13,8 +13,10 @@ way :class:`~npd_mpc.mpc.osqp_.OsqpBackend` runs it (set up once, then ``update_
 ``update_data_mat``, the recorded warm start, ``solve``), so the adapted rho carries over from
 QP to QP as in the loop, each QP with the iteration cap it had; the unchanged settings
 reproduce the recorded iteration counts (except where the backend retried a QP from cold
-duals or let it go on past the step's cap, which the replay does not do). Per variant: ADMM iterations (median / p95 / max over the QPs, and those of the QPs
-that took more than twice the median in the recording: the hard steps), CPU time per solve,
+duals or let it go on past the step's cap, which the replay does not do). Per variant: the QPs
+whose answer OSQP polished (with ``polishing`` on), ADMM iterations (median / p95 / max over the
+QPs, and those of the QPs that took more than twice the median in the recording: the hard
+steps), CPU time per solve (polishing included),
 and accuracy against the exact QP solution (OSQP at 1e-9 with polishing) over the QPs the
 variant solved (OSQP's 'solved' or 'solved inaccurate'; the others are counted): the largest
 deviation of the first input u_0, the largest violation of a clearance row's (backed-off)
@@ -22,8 +24,10 @@ bound, and the largest slack.
 
 An open-loop screen: in closed loop a different answer changes the next state, so a variant
 that looks good here still needs ``benchmarks/bench_mpc.py`` and a batch on scenarios the
-reference batch does not hold (the duality-gap check is the example: off, the hard steps took
-half the iterations here, but the guided MPC then touched an obstacle in one clutter scenario).
+reference batch does not hold (the duality-gap test is the example: off, the hard steps take
+half the iterations here, but in closed loop the guided MPC then touched obstacles, with
+polishing too: OSQP's polish fails on most QPs round the obstacle, where ADMM's active-set guess
+is wrong, so the answers there stay ADMM's).
 """
 
 from __future__ import annotations
@@ -53,9 +57,10 @@ ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_VARIANTS = (
     "as-in-loop:",
     "gap-off:check_dualgap=false",
+    "polish:polishing=true",
+    "polish-gap-off:polishing=true,check_dualgap=false",
     "rho-int-100:adaptive_rho_interval=100",
     "alpha-1.4:alpha=1.4",
-    "scaled-termination:scaled_termination=true",
 )
 
 
@@ -140,10 +145,11 @@ def exact_solution(qp: Any) -> np.ndarray:
 
 
 def replay(recs: list[Recorded], options: dict[str, Any]) -> tuple[np.ndarray, ...]:
-    """(iterations, CPU seconds, solutions, solved) of the recorded sequence under ``options``
-    (``solved``: OSQP's status 'solved' or 'solved inaccurate')."""
+    """(iterations, CPU seconds, solutions, solved, polished) of the recorded sequence under
+    ``options`` (``solved``: OSQP's status 'solved' or 'solved inaccurate'; ``polished``: the
+    answer is the polished one, with ``polishing`` on)."""
     m: osqp.OSQP | None = None
-    its, secs, sols, ok = [], [], [], []
+    its, secs, sols, ok, polished = [], [], [], [], []
     for r in recs:
         qp = r.qp
         lo, hi = np.maximum(qp.l, -1e30), np.minimum(qp.u, 1e30)
@@ -162,7 +168,8 @@ def replay(recs: list[Recorded], options: dict[str, Any]) -> tuple[np.ndarray, .
         its.append(int(res.info.iter))
         sols.append(np.array(res.x, copy=True))
         ok.append(str(res.info.status) in ("solved", "solved inaccurate"))
-    return np.array(its), np.array(secs), np.array(sols), np.array(ok)
+        polished.append(int(getattr(res.info, "status_polish", 0)) == 1)
+    return np.array(its), np.array(secs), np.array(sols), np.array(ok), np.array(polished)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,14 +203,14 @@ def main(argv: list[str] | None = None) -> int:
     rec_its = np.array([r.iters for r in recs])
     hard = rec_its > 2 * np.median(rec_its)
     clear = recs[0].qp.row_blocks["clearance"]
-    lines = ["| variant | settings | QPs not solved | iterations: median / p95 / max | hard QPs: "
-             "mean iterations "
+    lines = ["| variant | settings | QPs not solved | QPs polished | iterations: median / p95 / "
+             "max | hard QPs: mean iterations "
              "| CPU per solve: median / p95 [ms] | max abs(u_0 - exact) | max clearance-row "
              "violation [mm] | max slack [mm] (exact) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, over in variants:
         try:
-            its, secs, sols, ok = replay(recs, {**options, **over})
+            its, secs, sols, ok, polished = replay(recs, {**options, **over})
         except (TypeError, ValueError) as e:  # an unknown or invalid OSQP setting
             print(f"--variant {name}: {e}", file=sys.stderr)
             return 2
@@ -220,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         text = ", ".join(f"{k}={v}" for k, v in over.items()) or "the loop's"
         hard_txt = f"{its[hard].mean():.1f}" if hard.any() else "-"
         lines.append(
-            f"| {name} | {text} | {len(recs) - len(kept)} | "
+            f"| {name} | {text} | {len(recs) - len(kept)} | {int(polished.sum())} | "
             f"{np.median(its):.0f} / {np.percentile(its, 95):.0f} / "
             f"{its.max()} | {hard_txt} | {np.median(ms):.2f} / {np.percentile(ms, 95):.2f} | "
             f"{du:.3f} | {viol * 1e3:.2f} | {slack * 1e3:.2f} ({slack_exact * 1e3:.2f}) |")

@@ -397,3 +397,30 @@ def test_duals_shift_block_by_block(shift: str) -> None:
     be._y = y.copy()
     be.shift_duals(0)
     assert np.array_equal(be._y, y)
+
+
+def test_the_polished_answer_is_the_exact_qp_solution() -> None:
+    """osqp_polish (off by default): a QP near the obstacle, at osqp_eps 1e-3, is answered with
+    its exact solution (unpolished OSQP at 1e-9 as the reference; 1e-6 fits a direct KKT solve
+    against ADMM at 1e-9) and counted as polished; without polishing the answer is only
+    1e-3-accurate ADMM (the first input off by more than 1e-3)."""
+    pr, cm, z0, ref, zbar, ubar = _near_obstacle()
+    assert not pr.settings.osqp_polish and pr.settings.osqp_dualgap
+    exact = OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
+        update={"osqp_eps": 1e-9, "osqp_max_iter": 100000}), horizon=12), cm)
+    want = exact.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
+    admm = OsqpBackend(pr, cm)
+    assert not admm.options["polishing"] and admm.options["check_dualgap"]
+    loose = admm.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
+    assert want.ok and loose.ok and admm.polished == exact.polished == 0
+    assert np.max(np.abs(loose.u[0] - want.u[0])) > 1e-3
+    polish = OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
+        update={"osqp_polish": True}), horizon=12), cm)
+    assert polish.options["polishing"]
+    got = polish.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
+    assert got.ok and polish.polished == 1
+    np.testing.assert_allclose(got.u, want.u, atol=1e-6)
+    np.testing.assert_allclose(got.z, want.z, atol=1e-6)
+    # the duality-gap test is OSQP's setting
+    assert not OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
+        update={"osqp_dualgap": False}), horizon=12), cm).options["check_dualgap"]

@@ -13,15 +13,20 @@ previous solution shifted by the elapsed stages. ``adaptive_rho_interval`` is fi
 
 Real-time budget: each QP may take at most :attr:`OsqpBackend.iteration_cap` ADMM iterations,
 a retry from cold duals included (in closed loop ``step_max_iter`` for the active candidate,
-``alternative_max_iter`` for a comparison; offline ``osqp_max_iter``); the active candidate's QP
-stopped there without an iterate to keep goes on up to ``osqp_max_iter`` (rare: the hard steps
-a fallback would otherwise take), and every QP has :func:`qp_time_limit`
-seconds of wall time (``qp_budget`` of the solve period, shared by the ``candidates`` QPs of a
-closed-loop step). The iteration cap bounds a step deterministically; the wall-time limit only
-guards a loaded machine. When a solve stops at the budget its iterate is used
-only if its primal residual is within ``10 * osqp_eps`` (the clearance rows are backed off by
-``osqp_eps``, so the plan's clearances hold to that order): status ``inaccurate``; otherwise the
-solve fails and the controller replays its shifted previous plan or stops safely.
+``alternative_max_iter`` for a comparison; offline ``osqp_max_iter``), and every QP has
+:func:`qp_time_limit` seconds of wall time (``qp_budget`` of the solve period, shared by the
+``candidates`` QPs of a closed-loop step). The iteration cap bounds a step deterministically; the
+wall-time limit only guards a loaded machine. When a solve stops at the budget its iterate is
+used only if its primal residual is within ``10 * osqp_eps`` (the clearance rows are backed off
+by ``osqp_eps``, so the plan's clearances hold to that order): status ``inaccurate``; otherwise
+the solve fails and the controller replays its shifted previous plan or stops safely, except the
+active candidate's, which goes on from its iterate up to ``osqp_max_iter`` within the wall-time
+budget (rare: the hard steps a fallback would otherwise take).
+
+Accuracy: OSQP's duality-gap test (``osqp_dualgap``, on) is what keeps the slacks, and so the
+clearances, accurate; it also sets how many ADMM iterations the steps round an obstacle take.
+``osqp_polish`` polishes each answer (exact when OSQP's active-set guess is right).
+``benchmarks/osqp_settings.py`` measures both on a run's QPs.
 """
 
 from __future__ import annotations
@@ -105,7 +110,8 @@ class OsqpBackend(Backend):
             "adaptive_rho": True,
             "adaptive_rho_interval": s.osqp_rho_interval,
             "check_termination": 5,
-            "polishing": False,
+            "polishing": s.osqp_polish,
+            "check_dualgap": s.osqp_dualgap,
             "warm_starting": True,
         }
         #: largest primal residual of an iterate accepted when the budget runs out
@@ -125,6 +131,8 @@ class OsqpBackend(Backend):
         self.rescue_cap = int(s.osqp_max_iter)
         #: solves that went on past ``iteration_cap``
         self.rescues = 0
+        #: OSQP solves whose answer was polished (``osqp_polish``): exact QP solutions
+        self.polished = 0
 
     def reset(self) -> None:
         """Drop the OSQP workspace and warm-start data."""
@@ -219,11 +227,13 @@ class OsqpBackend(Backend):
         if ext is None or not hasattr(ext, "solution") or not hasattr(ext, "info"):
             res = solver.solve(raise_error=False)
             info = res.info
-            return str(info.status), int(info.iter), float(info.prim_res), res.x, res.y
-        ext.solve()
-        info = ext.info
-        sol = ext.solution
-        return str(info.status), int(info.iter), float(info.prim_res), sol.x, sol.y
+            x, y = res.x, res.y
+        else:
+            ext.solve()
+            info = ext.info
+            x, y = ext.solution.x, ext.solution.y
+        self.polished += int(getattr(info, "status_polish", 0)) == 1
+        return str(info.status), int(info.iter), float(info.prim_res), x, y
 
     def solve_qp(self, qp: QpData, x0: FloatArray) -> tuple[str, FloatArray | None, int, float, str]:
         """Solve ``qp`` from the primal guess ``x0`` (and the stored duals) within the budget:
@@ -260,7 +270,8 @@ class OsqpBackend(Backend):
             # stopped by the step's budget with no iterate to keep: go on from where it stopped
             # (OSQP continues from its last iterate) up to rescue_cap iterations in all, within
             # the wall-time budget, rather than fall back (a safe stop can leave the team in a
-            # moving obstacle's way)
+            # moving obstacle's way; handing the duals to the next step's QP instead, after one
+            # fallback step, was measured and dropped: see MpcSettings.step_max_iter)
             solver.update_settings(max_iter=self.rescue_cap - iters, time_limit=left)
             raw, more, prim, x, y = self._run()
             solver.update_settings(time_limit=self.time_limit, max_iter=self.iteration_cap)

@@ -253,9 +253,9 @@ class MpcSettings(ValidatedModel):
     # --- OSQP --------------------------------------------------------------------------------
     osqp_max_iter: int = Field(
         default=4000, ge=10,
-        description="OSQP iteration cap per QP offline (npd-mpc plan with qp_solver 'osqp'); in "
-        "closed loop, the most the active candidate's QP may go on to when it stopped at "
-        "step_max_iter with no iterate to keep (within qp_budget).",
+        description="OSQP iteration cap per QP offline (npd-mpc plan with qp_solver 'osqp') and "
+        "in a new candidate's warm-up; in closed loop, the most the active candidate's QP may go "
+        "on to when it stopped at step_max_iter with no iterate to keep (within qp_budget).",
     )
     step_max_iter: int = Field(
         default=150,
@@ -264,7 +264,9 @@ class MpcSettings(ValidatedModel):
         "its retry from cold duals included (OSQP backend): the step's deterministic budget "
         "(a warm-started QP takes ~10; 150 bounds the worst step at a few times the median). "
         "A solve stopped by it keeps its iterate if the constraints hold to 10 osqp_eps, else "
-        "it goes on up to osqp_max_iter within qp_budget before the controller falls back.",
+        "it goes on up to osqp_max_iter within qp_budget before the controller falls back "
+        "(failing at once instead, and handing the duals to the next step's QP, bounds the worst "
+        "step but was measured to turn a safe stop in clutter into 40 failed steps).",
     )
     osqp_eps: float = Field(default=1e-3, gt=0.0, description="OSQP absolute and relative tolerance.")
     osqp_rho: float = Field(default=1.0, gt=0.0, description="OSQP initial ADMM step rho.")
@@ -278,6 +280,19 @@ class MpcSettings(ValidatedModel):
     )
     osqp_rho_interval: int = Field(
         default=50, ge=1, description="OSQP adaptive_rho_interval (fixed: deterministic runs)."
+    )
+    osqp_polish: bool = Field(
+        default=False,
+        description="Polish each OSQP answer (OSQP's polishing: the KKT system of the active set "
+        "ADMM found, solved directly; one more factorisation, ~0.3 ms at N = 3, H = 20). When it "
+        "succeeds the answer is the exact QP solution; round an obstacle ADMM's active-set guess "
+        "is often wrong and it fails (benchmarks/osqp_settings.py counts it).",
+    )
+    osqp_dualgap: bool = Field(
+        default=True,
+        description="OSQP's duality-gap termination test (check_dualgap, OSQP >= 1.0). It sets "
+        "the hard steps' ADMM iterations (off: ~40 % fewer) and it is what keeps the slacks, and "
+        "so the clearances, accurate: off, closed-loop runs touched obstacles.",
     )
 
     # --- IPOPT -------------------------------------------------------------------------------
