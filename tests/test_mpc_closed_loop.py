@@ -100,9 +100,13 @@ def test_same_scenario_gives_identical_inputs_twice(solver: str) -> None:
 
 
 class _FailingBackend:
-    """Wraps a backend so that its subproblems fail on chosen solves (solver failure injection)."""
+    """Wraps a controller's backend so that its subproblems fail on chosen solves (solver
+    failure injection), counted from 1 over the control steps' subproblems (the warm-up's,
+    outside the steps, are not counted)."""
 
-    def __init__(self, backend, fail_calls: set[int]) -> None:
+    def __init__(self, ctrl: MpcController, fail_calls: set[int]) -> None:
+        backend = ctrl.backend
+        self.ctrl = ctrl
         self.inner = backend
         self.fail_calls = fail_calls
         self.calls = 0
@@ -110,6 +114,8 @@ class _FailingBackend:
         backend._subproblem = self._sub
 
     def _sub(self, *args, **kwargs):
+        if self.ctrl._warming:
+            return self._orig(*args, **kwargs)
         self.calls += 1
         if self.calls in self.fail_calls:
             return Subsolution("failed", None, 0, float("inf"), "injected failure")
@@ -124,8 +130,8 @@ def test_failed_solves_fall_back_then_stop_then_recover() -> None:
     s = sc.strategy.model_copy(update={"max_fallback_steps": 3, "guided": False, **UNHURRIED})
     ctrl = MpcController(team, s, world, sc.command_velocity(), solver="osqp")
     ctrl.reset(0.0, sc.q0_array())
-    # subproblem 1 is the warm-up solve of simulate's reset; the solves of calls 4..10 fail
-    _FailingBackend(ctrl.backend, set(range(6, 13)))
+    # the control steps' subproblems 5..11 fail
+    _FailingBackend(ctrl, set(range(5, 12)))
     res = simulate(team, sc.q0_array(), ctrl, 2.0, dt=sc.dt, control_period=sc.control_period,
                    world=world)
     assert res.status == "completed"
@@ -151,7 +157,7 @@ def test_every_recovery_from_a_fallback_is_counted() -> None:
     s = sc.strategy.model_copy(update={"guided": False, **UNHURRIED})
     ctrl = MpcController(team, s, world, sc.command_velocity(), solver="osqp")
     ctrl.reset(0.0, sc.q0_array())
-    _FailingBackend(ctrl.backend, {6, 10})  # subproblem 1 is the warm-up solve of simulate's reset
+    _FailingBackend(ctrl, {5, 9})  # the control steps' subproblems 5 and 9
     res = simulate(team, sc.q0_array(), ctrl, 1.5, dt=sc.dt, control_period=sc.control_period,
                    world=world)
     modes = [r["mode"] for r in res.info]
@@ -270,7 +276,7 @@ def test_a_failed_solve_is_retried_at_the_next_call() -> None:
     s = sc.strategy.model_copy(update={"guided": False})
     ctrl = MpcController(team, s, world, sc.command_velocity(), solver="osqp")
     ctrl.reset(0.0, sc.q0_array())
-    _FailingBackend(ctrl.backend, {4})  # subproblem 1: the warm-up solve at simulate's reset
+    _FailingBackend(ctrl, {3})  # the control steps' third subproblem
     res = simulate(team, sc.q0_array(), ctrl, 1.0, dt=sc.dt, control_period=0.05, world=world)
     modes = [r["mode"] for r in res.info]
     # solves 1, 2 at calls 0, 2; solve 3 (call 4) fails; call 5 solves again instead of holding

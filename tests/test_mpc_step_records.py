@@ -423,3 +423,26 @@ def test_a_switch_chosen_among_fresh_solves_is_applied_at_once(monkeypatch) -> N
     assert info[9]["candidates_solved"] == len(rec.ctrl.candidates) > 1
     assert info[9]["mode"] == "plan" and info[9]["route"] != state["victim"]
     assert rec.predictions[9].route == info[9]["route"]
+
+
+def test_the_first_step_starts_from_a_converged_plan() -> None:
+    """The first plan (outside the control steps) runs up to ``warm_up_iterations`` SQP
+    iterations per candidate, so the first closed-loop step's QP is a warm one: on bench-standard
+    (guided, four candidates) it takes a few ADMM iterations, against more than 50 when the
+    warm-up linearises once (the real-time iteration started from a first linearisation)."""
+    sc = load_scenario("bench-standard")
+    team = sc.build_team()
+    world = sc.build_world(team)
+    first: dict[int, int] = {}
+    for w in (1, sc.strategy.warm_up_iterations):
+        # qp_budget 10: no wall-time stop, whatever the machine's load
+        st = sc.strategy.model_copy(update={"warm_up_iterations": w, "qp_budget": 10.0})
+        ctrl = MpcController(team, st, world, sc.command_velocity(), solver="osqp")
+        ctrl(0.0, sc.q0_array())
+        warmed = [c.result.sqp_iterations for c in ctrl.candidates if c.result is not None]
+        assert len(warmed) == len(ctrl.candidates) > 1 and max(warmed) <= w
+        if w > 1:
+            assert max(warmed) > 1  # more than one linearisation before the first step
+        first[w] = int(ctrl.results[0]["iterations"])
+    assert sc.strategy.warm_up_iterations == 10
+    assert first[1] > 50 and first[10] <= 15, first

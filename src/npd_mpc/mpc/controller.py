@@ -320,8 +320,9 @@ class MpcController(Controller):
 
     def _warm_up(self, fresh: list[Candidate], z: FloatArray, t: float) -> None:
         """Solve each new candidate once, so that its solver set-up (allocation, first
-        factorisation) happens here, outside the control steps; the plan is kept as its warm
-        start only."""
+        factorisation) happens here, outside the control steps (the run's first plan with up to
+        ``warm_up_iterations`` SQP iterations: the real-time iteration then starts from a
+        converged plan, as SQP-RTI is initialised); the plan is kept as its warm start only."""
         target = self._target(z[:2])
         self._warming = True  # outside the control steps: the offline iteration cap
         try:
@@ -388,6 +389,8 @@ class MpcController(Controller):
             if not np.isfinite(zbar).all():
                 raise FloatingPointError("non-finite rollout")
             iters = s.ipopt_outer if self.solver == "ipopt" else s.sqp_iterations
+            if self._warming and self.active is None and self.solver != "ipopt":
+                iters = max(iters, s.warm_up_iterations)  # a converged plan to start from
             if phased:
                 res = yield from c.backend.solve_phases(z, t, ref, zbar, ubar, iters, s.tolerance)
             else:

@@ -243,6 +243,16 @@ class MpcSettings(ValidatedModel):
         le=100,
         description="SQP iterations per control step (1 = real-time iteration).",
     )
+    warm_up_iterations: int = Field(
+        default=10,
+        ge=1,
+        le=100,
+        description="SQP iterations (up to; the tolerance ends them) of the run's first plan, "
+        "solved before the first control step for every candidate (OSQP / qpsolvers backends): "
+        "the real-time iteration then starts from a converged plan, as SQP-RTI is initialised. "
+        "With 1 it starts from a first linearisation, and the first closed-loop steps can take "
+        "the step's whole ADMM budget (the largest step of many runs).",
+    )
     plan_iterations: int = Field(
         default=30, ge=1, le=500, description="SQP / outer iterations when planning offline."
     )
