@@ -4,7 +4,7 @@ Usage (from the repository root)::
 
     .venv/bin/python benchmarks/osqp_settings.py                        # bench-standard, plain MPC
     .venv/bin/python benchmarks/osqp_settings.py --family clutter --seed 7 --index 0 \\
-        --variant gap-off:check_dualgap=false --variant rho-int-100:adaptive_rho_interval=100
+        --variant gap-on:check_dualgap=true --variant rho-int-100:adaptive_rho_interval=100
 
 A closed-loop mpc-osqp run (without the guidance layer: one QP per step, so one OSQP workspace)
 is recorded: every QP of the active candidate with the warm start the backend gave it (primal
@@ -24,10 +24,12 @@ bound, and the largest slack.
 
 An open-loop screen: in closed loop a different answer changes the next state, so a variant
 that looks good here still needs ``benchmarks/bench_mpc.py`` and a batch on scenarios the
-reference batch does not hold (the duality-gap test is the example: off, the hard steps take
-half the iterations here, but in closed loop the guided MPC then touched obstacles, with
-polishing too: OSQP's polish fails on most QPs round the obstacle, where ADMM's active-set guess
-is wrong, so the answers there stay ADMM's).
+reference batch does not hold (the duality-gap test is the example: at eps 1e-3, off, the hard
+steps take half the iterations here, but in closed loop the guided MPC then touched obstacles,
+with polishing too: OSQP's polish fails on most QPs round the obstacle, where ADMM's active-set
+guess is wrong; at eps 3e-4, off, the slacks are smaller than at 1e-3 with it on, in fewer
+iterations, which 320 generated runs of four other seeds confirmed in closed loop: the defaults
+since then).
 """
 
 from __future__ import annotations
@@ -56,9 +58,10 @@ ROOT = Path(__file__).resolve().parents[1]
 #: the variants replayed when none is given
 DEFAULT_VARIANTS = (
     "as-in-loop:",
-    "gap-off:check_dualgap=false",
+    "gap-on:check_dualgap=true",
+    "eps-1e-3:eps_abs=1e-3,eps_rel=1e-3",
+    "eps-1e-3-gap-on:eps_abs=1e-3,eps_rel=1e-3,check_dualgap=true",  # the defaults before
     "polish:polishing=true",
-    "polish-gap-off:polishing=true,check_dualgap=false",
     "rho-int-100:adaptive_rho_interval=100",
     "alpha-1.4:alpha=1.4",
 )

@@ -58,10 +58,13 @@ def test_big_cylinder_is_passed_round(y: float) -> None:
     assert route["initial"] != "free" and ("obstacle 1" in route["initial"]
                                            or route["initial"].startswith("offset"))
     assert route["n_switches"] == 0  # the choice is stable
-    if y == -0.2:  # the case of the issue: the plain MPC ends in its "path blocked" safe stop
+    if y == -0.2:  # the case of the issue: the plain MPC does not get past it in time, with
+        # no contact (in its "path blocked" safe stop, or creeping round: 11.5 of 16 m at
+        # osqp_eps 3e-4)
         plain = run_scenario(_thesis_with([_tall_cylinder(7.0, y, 1.0)], guided=False),
                              figures=False).metrics
-        assert not plain["success"] and plain["safe_stop"]
+        assert not plain["success"] and plain["status"] == "stalled"
+        assert not plain["collided"] and plain["arrival"]["progress"] < 16.0 - 3.2  # [m]
 
 
 def test_feasible_reconfiguration_keeps_the_object_on_its_line() -> None:

@@ -293,7 +293,8 @@ def test_sqp_rti_step_is_the_qp_solution() -> None:
     rti = make_backend("ipopt", MpcProblem(pr.model, pr.settings.model_copy(
         update={"nlp_method": "sqp-rti"}), horizon=12), cm)
     qp = OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
-        update={"osqp_eps": 1e-9, "osqp_max_iter": 100000}), horizon=12), cm)
+        update={"osqp_eps": 1e-9, "osqp_max_iter": 100000, "osqp_dualgap": True}),
+        horizon=12), cm)
     qp.options.update(polishing=True)
     a = rti.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
     b = qp.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
@@ -400,17 +401,19 @@ def test_duals_shift_block_by_block(shift: str) -> None:
 
 
 def test_the_polished_answer_is_the_exact_qp_solution() -> None:
-    """osqp_polish (off by default): a QP near the obstacle, at osqp_eps 1e-3, is answered with
-    its exact solution (unpolished OSQP at 1e-9 as the reference; 1e-6 fits a direct KKT solve
-    against ADMM at 1e-9) and counted as polished; without polishing the answer is only
-    1e-3-accurate ADMM (the first input off by more than 1e-3)."""
+    """osqp_polish (off by default): a QP near the obstacle, at the default osqp_eps (3e-4, the
+    duality-gap test off), is answered with its exact solution (unpolished OSQP at 1e-9 as the
+    reference; 1e-6 fits a direct KKT solve against ADMM at 1e-9) and counted as polished;
+    without polishing the answer is only eps-accurate ADMM (the first input off by more than
+    1e-3)."""
     pr, cm, z0, ref, zbar, ubar = _near_obstacle()
-    assert not pr.settings.osqp_polish and pr.settings.osqp_dualgap
+    assert not pr.settings.osqp_polish and not pr.settings.osqp_dualgap
     exact = OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
-        update={"osqp_eps": 1e-9, "osqp_max_iter": 100000}), horizon=12), cm)
+        update={"osqp_eps": 1e-9, "osqp_max_iter": 100000, "osqp_dualgap": True}),
+        horizon=12), cm)
     want = exact.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
     admm = OsqpBackend(pr, cm)
-    assert not admm.options["polishing"] and admm.options["check_dualgap"]
+    assert not admm.options["polishing"] and not admm.options["check_dualgap"]
     loose = admm.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
     assert want.ok and loose.ok and admm.polished == exact.polished == 0
     assert np.max(np.abs(loose.u[0] - want.u[0])) > 1e-3
@@ -422,5 +425,5 @@ def test_the_polished_answer_is_the_exact_qp_solution() -> None:
     np.testing.assert_allclose(got.u, want.u, atol=1e-6)
     np.testing.assert_allclose(got.z, want.z, atol=1e-6)
     # the duality-gap test is OSQP's setting
-    assert not OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
-        update={"osqp_dualgap": False}), horizon=12), cm).options["check_dualgap"]
+    assert OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
+        update={"osqp_dualgap": True}), horizon=12), cm).options["check_dualgap"]

@@ -13,11 +13,13 @@ import numpy as np
 import pytest
 
 import npd_mpc.mpc.controller as controller_module
+from npd_mpc import families
 from npd_mpc.mpc import build_mpc_controller
 from npd_mpc.mpc.backend import OK_STATUSES, Subsolution
 from npd_mpc.mpc.controller import MpcController
 from npd_mpc.mpc.osqp_ import OsqpBackend
 from npd_mpc.mpc.problem import MpcProblem
+from npd_mpc.mpc.settings import MpcSettings
 from npd_mpc.scenario import Scenario, load_scenario, rotate_scenario
 from npd_mpc.simulate import simulate
 
@@ -232,21 +234,44 @@ def test_a_controller_called_before_reset_resets_at_that_call() -> None:
 
 def test_the_step_time_is_the_controller_clock_in_ms(monkeypatch) -> None:
     """``solve_ms`` is 1000 x the controller's clock difference over the step: with a clock
-    that ticks 1 ms per reading, a whole number of ms."""
+    that ticks 1 ms per reading, a whole number of ms; ``solve_cpu_ms`` is the same window on
+    the thread's CPU clock (read once at each end: one 0.25 ms tick), and the run summary's
+    ``solve_cpu_time_ms`` its statistics."""
     class Clock:
         now = 100.0004  # [s] not a whole number of ms: only a difference of readings is
+        cpu = 7.0001  # [s]
 
         @classmethod
         def perf_counter(cls) -> float:
             cls.now += 1e-3
             return cls.now
 
+        @classmethod
+        def thread_time(cls) -> float:
+            cls.cpu += 2.5e-4
+            return cls.cpu
+
     monkeypatch.setattr(controller_module, "time", Clock)
     sc = _with(load_scenario("bench-standard"), **UNHURRIED)
-    res = _run(sc, build_mpc_controller(sc, "osqp"), duration=0.5)
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = _run(sc, ctrl, duration=0.5)
     for r in res.info:
         assert r["solve_ms"] >= 1.0 and r["solve_ms"] == pytest.approx(round(r["solve_ms"]),
                                                                       abs=1e-6)
+        assert r["solve_cpu_ms"] == pytest.approx(0.25, abs=1e-9)  # [ms]
+    cpu = ctrl.summary()["solve_cpu_time_ms"]
+    assert cpu == pytest.approx({"median": 0.25, "p95": 0.25, "max": 0.25}, abs=1e-9)
+
+
+def test_the_cpu_step_time_is_within_the_wall_step_time() -> None:
+    """A thread cannot use more CPU time than the wall time that passes (both clocks read
+    round the same window; 0.05 ms allows for the two readings' order and resolution)."""
+    sc = _with(load_scenario("bench-standard"), **UNHURRIED)
+    ctrl = build_mpc_controller(sc, "osqp")
+    res = _run(sc, ctrl, duration=0.3)
+    assert res.info
+    for r in res.info:
+        assert 0.0 < r["solve_cpu_ms"] <= r["solve_ms"] + 0.05  # [ms]
 
 
 def test_the_guidance_re_plans_every_replan_period() -> None:
@@ -427,16 +452,18 @@ def test_a_switch_chosen_among_fresh_solves_is_applied_at_once(monkeypatch) -> N
 
 def test_the_first_step_starts_from_a_converged_plan() -> None:
     """The first plan (outside the control steps) runs up to ``warm_up_iterations`` SQP
-    iterations per candidate, so the first closed-loop step's QP is a warm one: on bench-standard
-    (guided, four candidates) it takes a few ADMM iterations, against more than 50 when the
-    warm-up linearises once (the real-time iteration started from a first linearisation)."""
-    sc = load_scenario("bench-standard")
+    iterations per candidate, so the first closed-loop step's QP is a warm one: on a generated
+    small-hole scenario (seed 7, index 4; guided, several candidates) the first step takes a few
+    ADMM iterations, against the whole 150-iteration step budget when the warm-up linearises
+    once (the real-time iteration started from a first linearisation)."""
+    sc = Scenario.model_validate(families.generate("small-hole", 7, 4).data)
     team = sc.build_team()
     world = sc.build_world(team)
     first: dict[int, int] = {}
-    for w in (1, sc.strategy.warm_up_iterations):
+    default = MpcSettings().warm_up_iterations
+    for w in (1, default):
         # qp_budget 10: no wall-time stop, whatever the machine's load
-        st = sc.strategy.model_copy(update={"warm_up_iterations": w, "qp_budget": 10.0})
+        st = MpcSettings(warm_up_iterations=w, qp_budget=10.0)
         ctrl = MpcController(team, st, world, sc.command_velocity(), solver="osqp")
         ctrl(0.0, sc.q0_array())
         warmed = [c.result.sqp_iterations for c in ctrl.candidates if c.result is not None]
@@ -444,5 +471,6 @@ def test_the_first_step_starts_from_a_converged_plan() -> None:
         if w > 1:
             assert max(warmed) > 1  # more than one linearisation before the first step
         first[w] = int(ctrl.results[0]["iterations"])
-    assert sc.strategy.warm_up_iterations == 10
+    assert default == 10
     assert first[1] > 50 and first[10] <= 15, first
+

@@ -23,6 +23,7 @@ from npd_mpc.report import (  # noqa: E402
     paired_comparison,
     plot_success_rates,
     plot_success_vs,
+    step_time_tails,
     success_panels,
     summary_markdown,
     wilson,
@@ -153,3 +154,35 @@ def test_figures_have_legends_distinct_styles_and_no_empty_panels(batch_dir: Pat
     xs = [tuple(ln.get_xdata()) for ln in lines]
     assert len(set(xs)) == len(xs)  # dodged: coinciding curves do not hide each other
     plt.close(fig)
+
+
+def test_step_time_tails_count_the_runs_within_the_targets() -> None:
+    """Per MPC strategy and clock: runs whose p95 <= 2 x and max <= 5 x their median step; a
+    clock the runs did not record is left out, analytic strategies (no MPC steps) too."""
+    def runs(wall: list[tuple[float, float, float]], cpu: list[tuple[float, float, float]] | None
+             ) -> pd.DataFrame:
+        rows = []
+        for i, (med, p95, mx) in enumerate(wall):
+            r = {"strategy": "mpc-osqp", "scenario_id": f"s{i}", "solve_ms_median": med,
+                 "solve_ms_p95": p95, "solve_ms_max": mx}
+            if cpu is not None:
+                r.update(zip(("solve_cpu_time_ms.median", "solve_cpu_time_ms.p95",
+                              "solve_cpu_time_ms.max"), cpu[i]))
+            rows.append(r)
+        rows.append({"strategy": "offset", "scenario_id": "s0", "solve_ms_median": math.nan,
+                     "solve_ms_p95": math.nan, "solve_ms_max": math.nan})
+        return pd.DataFrame(rows)
+
+    wall = [(2.0, 4.0, 10.0), (2.0, 4.2, 6.0), (1.0, 1.5, 5.5), (3.0, 3.3, 3.6)]  # [ms]
+    cpu = [(2.0, 3.0, 4.0), (2.0, 3.0, 4.0), (1.0, 1.5, 4.0), (3.0, 3.3, 16.0)]  # [ms]
+    t = step_time_tails(runs(wall, cpu))
+    assert t is not None and list(t["clock"]) == ["wall", "cpu"]
+    w, c = t.iloc[0], t.iloc[1]
+    assert w["runs"] == 4 and w["p95 <= 2 x median"].startswith("3/4 ")  # 4.2 / 2 > 2
+    assert w["max <= 5 x median"].startswith("3/4 ") and w["both"].startswith("2/4 ")
+    assert w["max / median (worst run)"] == pytest.approx(5.5)
+    assert w["p95 / median (median over runs)"] == pytest.approx(1.75)  # of 2, 2.1, 1.5, 1.1
+    assert c["p95 <= 2 x median"].startswith("4/4 ") and c["both"].startswith("3/4 ")
+    only_wall = step_time_tails(runs(wall, None))
+    assert only_wall is not None and list(only_wall["clock"]) == ["wall"]
+    assert step_time_tails(runs([], None).query("strategy == 'offset'")) is None

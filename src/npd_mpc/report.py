@@ -12,6 +12,9 @@ pyarrow). Definitions used throughout:
 - completion time is the simulated ``final_time`` of successful runs [s];
 - MPC solve time per (strategy, family): the median over runs of each run's median solve time and
   the 95th percentile over runs of each run's p95 [ms];
+- MPC step-time tails per strategy: the share of runs whose p95 step is within 2 x and whose
+  largest step within 5 x their median step, by wall clock and by the thread's CPU clock
+  (``solve_cpu_time_ms.*``, where the runs record it);
 - the feasibility test is judged on the ``reconfiguration`` runs: the obstacle was *avoided* when
   that run succeeded;
 - a batch extended with more scenarios or strategies (``npd-mpc batch --extend``) has *parts*
@@ -357,6 +360,41 @@ def mpc_where_infeasible(df: pd.DataFrame) -> pd.DataFrame | None:
     return pd.DataFrame(rows) if rows else None
 
 
+#: The real-time step's tail targets: a run's p95 and max step time against its median.
+TAIL_P95, TAIL_MAX = 2.0, 5.0
+#: Per-run step-time statistics by clock: wall (``solve_ms_*``, what a control loop waits for on
+#: this machine, load included) and the thread's CPU time (``solve_cpu_time_ms.*``).
+CLOCKS = {"wall": ("solve_ms_median", "solve_ms_p95", "solve_ms_max"),
+          "cpu": ("solve_cpu_time_ms.median", "solve_cpu_time_ms.p95", "solve_cpu_time_ms.max")}
+
+
+def step_time_tails(df: pd.DataFrame) -> pd.DataFrame | None:
+    """Per MPC strategy and clock: how many runs meet the tail targets (their p95 step within
+    ``TAIL_P95`` x and their largest within ``TAIL_MAX`` x their median step), and the median
+    over runs of the two ratios; clocks the batch did not record are left out."""
+    rows = []
+    for strategy, g in df[df["strategy"].str.startswith(MPC_PREFIX)].groupby("strategy"):
+        for clock, (c_med, c_p95, c_max) in CLOCKS.items():
+            if not {c_med, c_p95, c_max} <= set(g.columns):
+                continue
+            med, p95, mx = (pd.to_numeric(g[c], errors="coerce") for c in (c_med, c_p95, c_max))
+            ok = np.isfinite(med) & np.isfinite(p95) & np.isfinite(mx) & (med > 0)
+            if not ok.any():
+                continue
+            r95, rmax = (p95[ok] / med[ok]), (mx[ok] / med[ok])
+            n = int(ok.sum())
+            k95, kmax = int((r95 <= TAIL_P95).sum()), int((rmax <= TAIL_MAX).sum())
+            kboth = int(((r95 <= TAIL_P95) & (rmax <= TAIL_MAX)).sum())
+            rows.append({"strategy": strategy, "clock": clock, "runs": n,
+                         f"p95 <= {TAIL_P95:g} x median": rate_text(k95, n),
+                         f"max <= {TAIL_MAX:g} x median": rate_text(kmax, n),
+                         "both": rate_text(kboth, n),
+                         "p95 / median (median over runs)": float(r95.median()),
+                         "max / median (median over runs)": float(rmax.median()),
+                         "max / median (worst run)": float(rmax.max())})
+    return pd.DataFrame(rows) if rows else None
+
+
 def markdown_table(df: pd.DataFrame, index: bool = False) -> str:
     """A GitHub-flavoured Markdown table (floats to 4 significant digits, NaN as '-')."""
     if index:
@@ -461,6 +499,14 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
                 top = reasons.astype(str).str.slice(0, 120).value_counts().head(8)
                 out += ["Most frequent MPC safe-stop reasons:", ""]
                 out += [f"- {n} x {r}" for r, n in top.items()] + [""]
+    tails = step_time_tails(df)
+    if tails is not None:
+        out += ["## MPC step-time tails", "",
+                f"Per run: its p95 and its largest MPC step against its median step (the "
+                f"real-time targets: p95 <= {TAIL_P95:g} x, max <= {TAIL_MAX:g} x). Wall clock: "
+                "what a control loop waited for on this machine, with the batch's other "
+                "workers running beside it; CPU clock: the step's thread CPU time, which the "
+                "load does not move.", "", markdown_table(tails), ""]
     if "auto_choice" in df.columns:
         auto = df[df["strategy"] == "auto"]
         if len(auto) and auto["auto_choice"].notna().any():

@@ -540,7 +540,7 @@ class MpcController(Controller):
         self._now = t
         if self.settings.guided and self.guidance is not None:
             self._replan(t, q)  # timed separately (guidance_time_ms)
-        t_call = time.perf_counter()
+        t_call, t_cpu = time.perf_counter(), time.thread_time()
         z = self.model.z_from_q(q)
         self._pc = z[:2]
         target = self._target(z[:2])
@@ -636,7 +636,10 @@ class MpcController(Controller):
         # solve, the choice, fallback logic): what a control loop waits for; the guidance
         # layer's re-plans are timed apart (guidance_time_ms)
         shown = applied or self.active
+        # solve_cpu_ms: the same window on this thread's CPU clock (what the step costs
+        # whatever else the machine runs; the solvers run in this thread)
         info.update({"mode": mode, "solve_ms": 1e3 * (time.perf_counter() - t_call),
+                     "solve_cpu_ms": 1e3 * (time.thread_time() - t_cpu),
                      "route": shown.label if shown is not None else "",
                      "candidates_solved": len(evaluated)})
         if mode == "safe_stop" and self.safe_stop_reason:
@@ -661,6 +664,8 @@ class MpcController(Controller):
         """Run-level metrics: solve-time statistics, failure counts, modes used for avoidance,
         the routes used (``mpc_route``) and the guidance layer's time."""
         times = np.array([r["solve_ms"] for r in self.results]) if self.results else np.zeros(1)
+        cpu = (np.array([r.get("solve_cpu_ms", np.nan) for r in self.results])
+               if self.results else np.zeros(1))
         parts = {
             k: float(np.median([r[f"t_{k}_ms"] for r in self.results])) if self.results else 0.0
             for k in ("clearance", "linearise", "solve")
@@ -673,6 +678,12 @@ class MpcController(Controller):
                 "median": float(np.median(times)),
                 "p95": float(np.percentile(times, 95)),
                 "max": float(np.max(times)),
+            },
+            # the step times on the thread's CPU clock: their tails do not move with the load
+            "solve_cpu_time_ms": {
+                "median": float(np.median(cpu)),
+                "p95": float(np.percentile(cpu, 95)),
+                "max": float(np.max(cpu)),
             },
             "solve_time_split_median_ms": parts,
             "mpc_steps": len(self.results),

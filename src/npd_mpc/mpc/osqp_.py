@@ -23,8 +23,9 @@ the solve fails and the controller replays its shifted previous plan or stops sa
 active candidate's, which goes on from its iterate up to ``osqp_max_iter`` within the wall-time
 budget (rare: the hard steps a fallback would otherwise take).
 
-Accuracy: OSQP's duality-gap test (``osqp_dualgap``, on) is what keeps the slacks, and so the
-clearances, accurate; it also sets how many ADMM iterations the steps round an obstacle take.
+Accuracy: ``osqp_eps`` (3e-4) with OSQP's duality-gap test off (``osqp_dualgap``) keeps the
+slacks, and so the clearances, accurate in fewer ADMM iterations round an obstacle than 1e-3
+with the test on (the earlier defaults); at 1e-3 the test is needed.
 ``osqp_polish`` polishes each answer (exact when OSQP's active-set guess is right).
 ``benchmarks/osqp_settings.py`` measures both on a run's QPs.
 """

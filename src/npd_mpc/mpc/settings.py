@@ -278,7 +278,13 @@ class MpcSettings(ValidatedModel):
         "(failing at once instead, and handing the duals to the next step's QP, bounds the worst "
         "step but was measured to turn a safe stop in clutter into 40 failed steps).",
     )
-    osqp_eps: float = Field(default=1e-3, gt=0.0, description="OSQP absolute and relative tolerance.")
+    osqp_eps: float = Field(
+        default=3e-4, gt=0.0,
+        description="OSQP absolute and relative tolerance (also the clearance rows' back-off, "
+        "and a budget-stopped iterate is kept when its residual is within 10 x it). 3e-4 with "
+        "the duality-gap test off: fewer ADMM iterations round an obstacle than 1e-3 with it on "
+        "(the earlier defaults), and smaller slacks (results/osqp_settings.md).",
+    )
     osqp_rho: float = Field(default=1.0, gt=0.0, description="OSQP initial ADMM step rho.")
     osqp_scaling: int = Field(
         default=1,
@@ -299,10 +305,12 @@ class MpcSettings(ValidatedModel):
         "is often wrong and it fails (benchmarks/osqp_settings.py counts it).",
     )
     osqp_dualgap: bool = Field(
-        default=True,
-        description="OSQP's duality-gap termination test (check_dualgap, OSQP >= 1.0). It sets "
-        "the hard steps' ADMM iterations (off: ~40 % fewer) and it is what keeps the slacks, and "
-        "so the clearances, accurate: off, closed-loop runs touched obstacles.",
+        default=False,
+        description="OSQP's duality-gap termination test (check_dualgap, OSQP >= 1.0). On, it "
+        "sets the hard steps' ADMM iterations (more than off at the same osqp_eps); off, the "
+        "primal accuracy comes from osqp_eps (3e-4: smaller slacks than 1e-3 with the test "
+        "on). Off at 1e-3 the slacks grow and closed-loop runs touched "
+        "obstacles: turn it on when raising osqp_eps.",
     )
 
     # --- IPOPT -------------------------------------------------------------------------------
