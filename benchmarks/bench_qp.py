@@ -148,7 +148,9 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["| solver | median per QP [ms] | max per QP [ms] | max abs(u_0 - u_0 ref) | "
              "max constraint violation | max relative cost gap | notes |",
              "|---|---|---|---|---|---|---|",
-             figures("osqp (real time: warm-started, eps 1e-3, in the loop)", osqp_sols, osqp_times)]
+             figures(f"osqp (real time: warm-started, eps {pr.settings.osqp_eps:g}"
+                     f"{', duality-gap test' if pr.settings.osqp_dualgap else ''}, in the loop)",
+                     osqp_sols, osqp_times)]
     for name in solvers:
         xs: list[np.ndarray | None] = []
         ts: list[float] = []

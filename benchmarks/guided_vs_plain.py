@@ -46,7 +46,7 @@ def _run(job: tuple[dict[str, Any], str, str]) -> dict[str, Any]:
     route = (m.get("mpc_route") or {}).get("initial", "")
     return {"id": sid, "family": sid.rsplit("-s", 1)[0], "variant": variant,
             "success": bool(m["success"]), "status": m["status"],
-            "collided": bool(m["collided"]),
+            "collided": bool(m["collided"]), "min_clearance": float(m["min_clearance"]),
             "step_ms": (m.get("solve_time_ms") or {}).get("median", math.nan),
             "route": route.split(" ")[0] if route else ""}
 
@@ -102,6 +102,10 @@ def main(argv: list[str] | None = None) -> int:
     lines += ["", "Outcomes: " + "; ".join(f"{v}: {dict(c)}" for v, c in status.items()),
               "", "Routes the guided MPC started on: "
               + str(dict(Counter(r["route"] for r in by[("guided", "all")]))), ""]
+    touched = sorted((r["variant"], r["id"], r["min_clearance"]) for r in rows if r["collided"])
+    if touched:
+        lines += ["Contacts (variant, scenario, min clearance [m]): "
+                  + ", ".join(f"{v} {i} ({c:+.4f})" for v, i, c in touched), ""]
     text = "\n".join(lines)
     print(text)
     if args.out:
