@@ -427,3 +427,20 @@ def test_the_polished_answer_is_the_exact_qp_solution() -> None:
     # the duality-gap test is OSQP's setting
     assert OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
         update={"osqp_dualgap": True}), horizon=12), cm).options["check_dualgap"]
+
+
+def test_osqp_alpha_reaches_the_workspace_and_changes_the_iterations() -> None:
+    """osqp_alpha is OSQP's relaxation parameter: the default is OSQP's own (1.6), a value set
+    in the settings is the workspace's, and on a QP near the obstacle it changes how many ADMM
+    iterations OSQP takes (a relaxation that did nothing would not), both answers solved."""
+    pr, cm, z0, ref, zbar, ubar = _near_obstacle()
+    assert pr.settings.osqp_alpha == 1.6
+    iters = {}
+    for alpha in (1.6, 1.0):
+        be = OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
+            update={"osqp_alpha": alpha}), horizon=12), cm)
+        res = be.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
+        assert res.ok and be._solver is not None
+        assert be._solver.settings.alpha == pytest.approx(alpha, abs=1e-12)
+        iters[alpha] = res.iterations
+    assert iters[1.6] != iters[1.0], iters

@@ -107,6 +107,7 @@ class OsqpBackend(Backend):
             "max_iter": s.osqp_max_iter,
             "time_limit": self.time_limit,
             "rho": s.osqp_rho,
+            "alpha": s.osqp_alpha,
             "scaling": s.osqp_scaling,
             "adaptive_rho": True,
             "adaptive_rho_interval": s.osqp_rho_interval,
