@@ -663,9 +663,8 @@ class MpcController(Controller):
     def summary(self) -> dict[str, Any]:
         """Run-level metrics: solve-time statistics, failure counts, modes used for avoidance,
         the routes used (``mpc_route``) and the guidance layer's time."""
-        times = np.array([r["solve_ms"] for r in self.results]) if self.results else np.zeros(1)
-        cpu = (np.array([r.get("solve_cpu_ms", np.nan) for r in self.results])
-               if self.results else np.zeros(1))
+        times, cpu = (np.array([[r["solve_ms"], r["solve_cpu_ms"]] for r in self.results]).T
+                      if self.results else (np.zeros(1), np.zeros(1)))
         parts = {
             k: float(np.median([r[f"t_{k}_ms"] for r in self.results])) if self.results else 0.0
             for k in ("clearance", "linearise", "solve")
