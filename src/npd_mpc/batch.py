@@ -52,7 +52,7 @@ import threading
 import time
 import traceback
 from collections import deque
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, wait
 from concurrent.futures import TimeoutError as FutureTimeoutError
 from concurrent.futures.process import BrokenProcessPool
@@ -111,9 +111,9 @@ BOOKKEEPING_COLUMNS = (*TIMING_COLUMNS, "invocation")
 #: The arguments that make a batch what it is, with their command-line names.
 IDENTITY_OPTIONS = {"families": "--family", "count": "--count", "seed": "--seed",
                     "strategies": "--strategies", "duration": "--duration",
-                    "time_limit": "--time-limit"}
+                    "time_limit": "--time-limit", "settings": "--set"}
 #: Of those, the ones ``--extend`` may not change (they decide every run's result).
-FIXED_BY_EXTEND = ("families", "seed", "duration", "time_limit")
+FIXED_BY_EXTEND = ("families", "seed", "duration", "time_limit", "settings")
 
 
 # ------------------------------------------------------------------------------------ tasks
@@ -155,6 +155,9 @@ class BatchConfig:
     retry_failed: bool = False
     progress: bool = True
     extend: bool = False  # allow other count / strategies than the folder's batch
+    #: strategy settings overridden in every run (name -> value, ``npd-mpc batch --set``); each
+    #: applies to the strategies that have it
+    settings: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "families", parse_families(self.families))
@@ -173,12 +176,33 @@ class BatchConfig:
         if self.duration is not None and not (self.duration > 0 and math.isfinite(self.duration)):
             raise ConfigurationError(f"--duration must be a finite number > 0 s, got "
                                      f"{self.duration:g}")
+        object.__setattr__(self, "settings", dict(sorted(dict(self.settings).items())))
+        check_settings(self.settings, self.strategies)
 
     def identity(self) -> dict[str, Any]:
         """The arguments that decide the results (stored in the database's meta table)."""
-        return {"families": list(self.families), "count": self.count, "seed": self.seed,
-                "strategies": list(self.strategies), "duration": self.duration,
-                "time_limit": self.time_limit}
+        out = {"families": list(self.families), "count": self.count, "seed": self.seed,
+               "strategies": list(self.strategies), "duration": self.duration,
+               "time_limit": self.time_limit}
+        if self.settings:  # absent when none: the identity of batches made before --set
+            out["settings"] = dict(self.settings)
+        return out
+
+
+def check_settings(settings: Mapping[str, Any], strategies: Sequence[str]) -> None:
+    """Raise :class:`~npd_mpc.errors.ConfigurationError` unless every setting belongs to one of
+    ``strategies`` at least and is valid for each of them that has it."""
+    from .scenario.io import _strategy_from_dict, apply_settings, setting_names, settings_for
+
+    for name in settings:
+        if not any(name.split(".")[0] in setting_names(k) for k in strategies):
+            raise ConfigurationError(
+                f"--set {name}: none of the strategies {', '.join(strategies)} has a setting "
+                f"{name.split('.')[0]!r}")
+    for kind in strategies:
+        mine = settings_for(kind, settings)
+        if mine:
+            apply_settings(_strategy_from_dict({"kind": kind}, "--set"), mine, "--set")
 
 
 def parse_strategies(spec: str | Sequence[str]) -> tuple[str, ...]:
@@ -210,9 +234,24 @@ def plan_tasks(cfg: BatchConfig) -> tuple[list[GeneratedScenario], list[Task]]:
     """The scenarios of ``cfg`` and one task per (scenario, strategy), scenario-major order."""
     scenarios = generate_batch(cfg.families, cfg.count, cfg.seed, duration=cfg.duration)
     _check_schema(scenarios)
-    tasks = [Task(s.scenario_id, s.family, s.seed, s.index, k, s.data, cfg.time_limit)
+    tasks = [Task(s.scenario_id, s.family, s.seed, s.index, k, _task_data(s, k, cfg.settings),
+                  cfg.time_limit)
              for s in scenarios for k in cfg.strategies]
     return scenarios, tasks
+
+
+def _task_data(s: GeneratedScenario, kind: str, settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The scenario data a run of ``kind`` gets: the generated scenario's, or with the settings
+    that ``kind`` has, its strategy set to ``kind`` with them (the scenarios table keeps the
+    generated data)."""
+    from .scenario import scenario_from_dict
+    from .scenario.io import settings_for
+
+    mine = settings_for(kind, settings)
+    if not mine:
+        return s.data
+    sc = scenario_from_dict(s.data, s.scenario_id).with_strategy(kind).with_settings(mine)
+    return {**s.data, "strategy": sc.strategy.model_dump(mode="json", exclude_none=True)}
 
 
 def _check_schema(scenarios: Sequence[GeneratedScenario]) -> None:
@@ -611,6 +650,8 @@ def _now() -> str:
 def _option_value(key: str, v: Any) -> str:
     if isinstance(v, (list, tuple)):
         return ",".join(str(x) for x in v)
+    if isinstance(v, Mapping):
+        return ",".join(f"{k}={x}" for k, x in v.items()) or "(none)"
     if v is None:
         return {"duration": "(the scenarios' own)", "time_limit": "(none)"}.get(key, "(none)")
     if isinstance(v, float):

@@ -419,6 +419,15 @@ def batch_commands(meta: dict[str, Any]) -> list[str]:
     return [batch_command(b) for b in runs]
 
 
+def _toml_value(value: Any) -> str:
+    """``value`` as ``--set`` reads it back (TOML; a string quoted only when it must be)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return value if value.replace("_", "").replace("-", "").isalnum() else json.dumps(value)
+    return json.dumps(value)
+
+
 def batch_command(b: dict[str, Any]) -> str:
     """The ``npd-mpc batch`` command line of one invocation record of the meta table."""
     a = b.get("args") or {}
@@ -430,6 +439,8 @@ def batch_command(b: dict[str, Any]) -> str:
         cmd += f" --duration {a['duration']:g}"
     if a.get("time_limit") is not None:
         cmd += f" --time-limit {a['time_limit']:g}"
+    for name, value in (a.get("settings") or {}).items():
+        cmd += f" --set {name}={_toml_value(value)}"
     if b.get("extend"):
         cmd += " --extend"
     if b.get("scheduler"):

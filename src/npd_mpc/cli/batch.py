@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigurationError
-from .common import echo
+from .common import add_settings_option, echo, parse_settings
 
 
 def add_parser(subparsers: Any) -> None:
@@ -42,6 +42,8 @@ def add_parser(subparsers: Any) -> None:
                    "in a solver call are killed shortly after it")
     p.add_argument("--duration", type=float, default=None,
                    help="override every scenario's simulated duration [s]")
+    add_settings_option(p, "every run of the strategies that have it (part of the batch's "
+                        "identity, like --seed)")
     p.add_argument("--retry-failed", action="store_true",
                    help="run again the runs stored as error or timeout")
     p.add_argument("--extend", action="store_true",
@@ -76,6 +78,7 @@ def run(args: argparse.Namespace) -> int:
         out=args.out, workers=(os.cpu_count() or 1) if args.workers is None else args.workers,
         scheduler=args.scheduler, time_limit=args.time_limit, duration=args.duration,
         retry_failed=args.retry_failed, progress=args.progress, extend=args.extend,
+        settings=parse_settings(args.settings),
     )
     s = run_batch(cfg)
     counts = ", ".join(f"{k}: {v}" for k, v in sorted(s.counts.items()))

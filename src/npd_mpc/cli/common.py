@@ -29,6 +29,35 @@ def add_common_options(parser: argparse.ArgumentParser) -> None:
                    help="no progress bars (they are drawn only when stderr is a terminal)")
 
 
+def add_settings_option(parser: argparse.ArgumentParser, what: str) -> None:
+    """Register ``--set NAME=VALUE`` (repeatable): a strategy setting overridden for ``what``."""
+    parser.add_argument(
+        "--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
+        help=f"set a strategy setting for {what}, e.g. --set step_max_iter=40 --set "
+        "qp_solver=piqp (repeatable; VALUE as in TOML, a bare word is a string; a dotted NAME "
+        "reaches a nested table such as guidance.replan_period)")
+
+
+def parse_settings(items: list[str] | None) -> dict[str, Any]:
+    """``["NAME=VALUE", ...]`` -> {name: value}, each VALUE read as a TOML value (``40``,
+    ``1e-3``, ``true``, ``[1, 2]``, ``"text"``), a bare word as a string."""
+    from ..errors import ConfigurationError
+    from ..scenario.io import tomllib
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        name, eq, text = item.partition("=")
+        name, text = name.strip(), text.strip()
+        if not eq or not name or not text:
+            raise ConfigurationError(f"--set {item!r}: write NAME=VALUE, e.g. --set step_max_iter=40")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text
+        out[name] = value
+    return out
+
+
 def configure(args: argparse.Namespace) -> None:
     """Set the package logger's level and stderr handler from ``args`` (until :func:`unconfigure`)
     and set ``args.progress``."""

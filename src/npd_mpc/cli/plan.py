@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..scenario import load_scenario
-from .common import echo
+from .common import add_settings_option, echo, parse_settings
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -27,6 +27,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
                    "reduced to a safe file name)")
     p.add_argument("--iterations", type=int, metavar="N",
                    help="SQP / outer iterations (default: [strategy] plan_iterations)")
+    add_settings_option(p, "the plan (the MPC's settings)")
     p.set_defaults(func=main)
 
 
@@ -40,7 +41,12 @@ def main(args: argparse.Namespace) -> int:
 
     if args.iterations is not None and args.iterations < 1:
         raise ConfigurationError(f"--iterations must be >= 1, got {args.iterations}")
+    settings = parse_settings(args.settings)
     sc = load_scenario(args.scenario)
+    if settings:
+        if not str(sc.strategy.kind).startswith("mpc"):
+            sc = sc.with_strategy("mpc")  # the MPC's defaults, the file's margin kept
+        sc = sc.with_settings(settings)
     solver = args.solver
     out = prepare_output_dir(args.out or default_out(sc.name, f"plan-{solver or 'default'}"))
     # plan_scenario's progress flag is the MPC side's (a bar over the iterations); passed when

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..errors import ScenarioError
 from ..scenario import STRATEGY_KINDS, load_scenario
-from .common import echo
+from .common import add_settings_option, echo, parse_settings
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -26,6 +26,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, metavar="DIR",
                    help="output directory (default: out/<scenario-name>-<strategy>/, the name "
                    "reduced to a safe file name)")
+    add_settings_option(p, "this run")
     p.add_argument("--animate", action="store_true", help="also write animation.gif")
     p.add_argument("--no-figures", action="store_true", help="write only metrics and trajectory")
     p.add_argument("--json", action="store_true",
@@ -48,10 +49,14 @@ def main(args: argparse.Namespace) -> int:
     if args.strategy is not None and args.strategy not in STRATEGY_KINDS:
         raise ScenarioError(f"--strategy {args.strategy}: unknown strategy kind; expected one of "
                             + ", ".join(STRATEGY_KINDS))
+    settings = parse_settings(args.settings)
     sc = load_scenario(args.scenario)
-    kind = args.strategy or sc.strategy.kind
+    if args.strategy is not None:
+        sc = sc.with_strategy(args.strategy)
+    sc = sc.with_settings(settings)
+    kind = sc.strategy.kind
     out = args.out or default_out(sc.name, kind)
-    outcome = run_scenario(sc, args.strategy, out_dir=out, animate=args.animate,
+    outcome = run_scenario(sc, None, out_dir=out, animate=args.animate,
                            progress=args.progress, figures=not args.no_figures)
     if args.json:
         print(json.dumps(outcome.metrics, indent=2))

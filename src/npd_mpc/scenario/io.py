@@ -118,6 +118,46 @@ def _strategy_from_dict(data: dict[str, Any], source: str) -> Any:
         raise ScenarioError(f"{source}: {_describe(e.errors(include_url=False)[0], data)}") from None
 
 
+def setting_names(kind: str) -> tuple[str, ...]:
+    """The settings of strategy ``kind`` (the top-level fields of its ``[strategy]`` table)."""
+    model = _STRATEGY_MODELS.get(kind)
+    return tuple(f for f in model.model_fields if f != "kind") if model is not None else ()
+
+
+def settings_for(kind: str, settings: Mapping[str, Any]) -> dict[str, Any]:
+    """The entries of ``settings`` (name -> value, dotted names reach nested tables) that strategy
+    ``kind`` has."""
+    names = set(setting_names(kind))
+    return {k: v for k, v in settings.items() if k.split(".")[0] in names}
+
+
+def apply_settings(strategy: Any, settings: Mapping[str, Any], source: str = "--set") -> Any:
+    """``strategy`` (a strategy model) with ``settings`` set: name -> value, a dotted name such
+    as ``guidance.replan_margin`` reaching a nested table. Validated as a ``[strategy]`` table
+    is; raises :class:`~npd_mpc.errors.ScenarioError` naming an unknown setting (and the closest
+    names) or a bad value."""
+    if not settings:
+        return strategy
+    kind = str(strategy.kind)
+    data = strategy.model_dump()
+    for name, value in settings.items():
+        parts = str(name).split(".")
+        if parts[0] not in setting_names(kind):
+            close = difflib.get_close_matches(parts[0], setting_names(kind), n=3)
+            hint = f"did you mean {' or '.join(close)}?" if close else (
+                "`npd-mpc scenarios --show NAME` prints a scenario with its strategy's settings")
+            raise ScenarioError(f"{source} {name}: strategy {kind} has no setting "
+                                f"{parts[0]!r}; {hint}")
+        table = data
+        for i, part in enumerate(parts[:-1]):
+            if not isinstance(table.get(part), dict):
+                raise ScenarioError(f"{source} {name}: {'.'.join(parts[:i + 1])} of strategy "
+                                    f"{kind} is a value, not a table")
+            table = table[part]
+        table[parts[-1]] = value
+    return _strategy_from_dict(data, source)
+
+
 # ---------------------------------------------------------------------------------- loading
 def _builtin_dir() -> Any:
     return resources.files("npd_mpc") / "scenarios"

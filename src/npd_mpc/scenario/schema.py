@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 import os
 import unicodedata
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
@@ -472,6 +473,17 @@ class Scenario(_Spec):
         data: dict[str, Any] = {k: v for k, v in old.items() if k in new_fields and k != "kind"}
         data["kind"] = kind
         return self.model_copy(update={"strategy": _strategy_from_dict(data, f"--strategy {kind}")})
+
+    def with_settings(self, settings: Mapping[str, Any], source: str = "--set") -> Scenario:
+        """A copy whose strategy has ``settings`` set (name -> value; a dotted name such as
+        ``guidance.replan_margin`` reaches a nested table), validated as the file's
+        ``[strategy]`` table is: :class:`~npd_mpc.errors.ScenarioError` names an unknown setting
+        or a bad value."""
+        from .io import apply_settings
+
+        if not settings:
+            return self
+        return self.model_copy(update={"strategy": apply_settings(self.strategy, settings, source)})
 
     def to_toml(self, comments: bool = False) -> str:
         """The scenario as TOML text that :func:`load_scenario` reads back to an equal scenario;
