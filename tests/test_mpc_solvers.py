@@ -444,3 +444,44 @@ def test_osqp_alpha_reaches_the_workspace_and_changes_the_iterations() -> None:
         assert be._solver.settings.alpha == pytest.approx(alpha, abs=1e-12)
         iters[alpha] = res.iterations
     assert iters[1.6] != iters[1.0], iters
+
+
+@pytest.mark.parametrize("solver", ["osqp", "piqp"])
+def test_a_qp_out_of_range_fails_without_reaching_the_solver(
+        solver: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A linearisation near an arm singularity gives constraint entries of 1e7-1e10 (seen on
+    generated scenarios in comparison candidates), which OSQP cannot factorise (it prints to
+    stdout): such a QP fails at once with a detail naming the row block; entries up to the limit
+    and finite data pass."""
+    from npd_mpc.mpc.problem import QP_ENTRY_LIMIT
+    from npd_mpc.mpc.qpsolvers_ import QpsolversBackend
+
+    if solver != "osqp":
+        pytest.importorskip(solver)
+    rng = np.random.default_rng(3)
+    good = _equality_qp(rng, 6, 2, np.eye(6, dtype=bool))
+    good.row_blocks["dynamics"] = slice(6, 8)
+    assert good.out_of_range() is None
+    a = good.A.copy()
+    row_of = a.indices
+    k = int(np.flatnonzero(row_of >= 6)[0])  # an entry of a 'dynamics' row
+    a.data[k] = QP_ENTRY_LIMIT  # at the limit: still passes
+    assert QpData(good.P, good.q, a, good.l, good.u, good.row_blocks).out_of_range() is None
+    a.data[k] = -3e10
+    bad = QpData(good.P, good.q, a, good.l, good.u, good.row_blocks)
+    why = bad.out_of_range()
+    assert why is not None and "dynamics row" in why and "3e+10" in why
+    nan_q = QpData(good.P, np.full(6, np.nan), good.A, good.l, good.u, good.row_blocks)
+    assert "not finite" in (nan_q.out_of_range() or "")
+
+    pr, cm, _ = _problem(qp_solver=solver)
+    be = OsqpBackend(pr, cm) if solver == "osqp" else QpsolversBackend(pr, cm)
+    monkeypatch.setattr(pr, "qp", lambda *args, **kw: bad)
+    called = []
+    monkeypatch.setattr(be, "solve_qp", lambda *args: called.append(1))
+    if solver == "osqp":
+        monkeypatch.setattr(be, "_load", lambda *args: called.append(1))
+    timing = {"linearise": 0.0, "solve": 0.0}
+    sub = be._subproblem(None, np.zeros((1, 1)), np.zeros((1, 1)), None, None, timing)
+    assert sub.status == "failed" and sub.w is None and "dynamics row" in sub.detail
+    assert called == []

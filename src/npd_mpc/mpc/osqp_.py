@@ -27,6 +27,9 @@ Accuracy: ``osqp_eps`` (3e-4) with OSQP's duality-gap test off (``osqp_dualgap``
 slacks, and so the clearances, accurate in fewer ADMM iterations round an obstacle than 1e-3
 with the test on (the earlier defaults); at 1e-3 the test is needed.
 ``osqp_polish`` polishes each answer (exact when OSQP's active-set guess is right).
+A QP whose data is non-finite or has a constraint entry beyond
+:data:`~npd_mpc.mpc.problem.QP_ENTRY_LIMIT` (a linearisation near an arm singularity) fails before
+it reaches OSQP, which could not factorise it.
 ``benchmarks/osqp_settings.py`` measures both on a run's QPs.
 """
 
@@ -323,6 +326,9 @@ class OsqpBackend(Backend):
         s = pr.settings
         qp = pr.qp(z0, zbar, ubar, ref, rows, backoff=s.sample_backoff + s.osqp_eps)
         timing["linearise"] += time.perf_counter() - t
+        bad = qp.out_of_range()
+        if bad is not None:  # OSQP would fail to factorise it (and print to stdout)
+            return Subsolution("failed", None, 0, math.inf, bad)
         t = time.perf_counter()
         try:
             self._load(qp)

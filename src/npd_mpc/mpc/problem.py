@@ -243,6 +243,14 @@ class ClearanceRows:
         return float(self.distance[self.active].min()) if self.active.any() else math.inf
 
 
+#: Largest constraint-matrix entry of a QP handed to a solver. The rows are unit-scale (the
+#: entries of normal QPs stay below ~1e2 on the generated families); a linearisation point near
+#: an arm singularity (X_i = 0, where a heading rate grows like 1/X_i) gives dynamics entries of
+#: 1e7-1e10, which OSQP cannot factorise (it prints "KKT matrix is not quasidefinite") and no
+#: solver answers to any use: such a QP fails at once.
+QP_ENTRY_LIMIT = 1e6
+
+
 @dataclass
 class QpData:
     """One QP  min 1/2 w'Pw + q'w  s.t.  l <= A w <= u  (P upper-triangular CSC)."""
@@ -255,6 +263,24 @@ class QpData:
     row_blocks: dict[str, slice]
     #: the linearisation point as a decision vector (slacks zero), when the QP has one
     w_bar: FloatArray | None = None
+
+    def out_of_range(self, limit: float = QP_ENTRY_LIMIT) -> str | None:
+        """Why the QP is not worth a solver's time, or None: a non-finite entry, or a
+        constraint-matrix entry beyond ``limit`` (:data:`QP_ENTRY_LIMIT`)."""
+        if not (np.isfinite(self.A.data).all() and np.isfinite(self.P.data).all()
+                and np.isfinite(self.q).all()):
+            return "QP data not finite (the linearisation point left the model's range)"
+        if self.A.nnz == 0:
+            return None
+        k = int(np.argmax(np.abs(self.A.data)))
+        big = float(abs(self.A.data[k]))
+        if big > limit:
+            row = int(self.A.indices[k])  # CSC: the row of data entry k
+            block = next((name for name, sl in self.row_blocks.items()
+                          if sl.start <= row < sl.stop), "constraint")
+            return (f"linearisation out of range: a {block} row has an entry of {big:.3g} "
+                    f"(> {limit:g}): the plan's rollout nears an arm singularity X_i = 0")
+        return None
 
 
 class _Pattern:

@@ -133,6 +133,9 @@ class QpsolversBackend(Backend):
         t = time.perf_counter()
         qp = pr.qp(z0, zbar, ubar, ref, rows, backoff=pr.settings.sample_backoff)
         timing["linearise"] += time.perf_counter() - t
+        bad = qp.out_of_range()
+        if bad is not None:
+            return Subsolution("failed", None, 0, math.inf, bad)
         t = time.perf_counter()
         try:
             status, w, iters, res, detail = self.solve_qp(qp, pr.layout.join(zbar, ubar))
