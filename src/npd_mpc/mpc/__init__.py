@@ -8,7 +8,8 @@ result, outer loop), :mod:`.osqp_` and :mod:`.casadi_` (the two backends), :mod:
 (the QP backend with any solver qpsolvers offers), :mod:`.structured` (the NLP backend's
 stage-structured methods: sqpmethod-RTI with HPIPM, fatrop), :mod:`.candidates` (one local MPC
 per route candidate and the choice between them), :mod:`.controller` (closed loop with
-guidance, fallbacks and the safe stop), :mod:`.plan` (offline long-horizon planning). The route
+guidance, fallbacks and the safe stop), :mod:`.evasion` (the safe stop's evasive motion from a
+moving obstacle), :mod:`.plan` (offline long-horizon planning). The route
 candidates come from :mod:`npd_mpc.guidance`.
 
 ``build_mpc_controller(scenario, solver)`` is the entry point used by the strategies layer.

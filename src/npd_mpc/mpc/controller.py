@@ -11,8 +11,9 @@ wall time on a loaded machine).
 Failure handling: a solve that fails, is infeasible, or whose clearance slack exceeds
 ``max_violation`` (contact predicted) never raises. The controller replays the shifted previous
 plan for at most ``max_fallback_steps`` control steps, then commands a safe stop (all inputs zero:
-every mode halts and the grasp is kept), and returns to the solver's plans as soon as a solve
-succeeds. A plan that keeps the object still for ``stall_time`` while motion is commanded (a
+every mode halts and the grasp is kept; when a moving obstacle would come within ``margin`` of the
+standing team, the evasive stop of :mod:`.evasion` moves the object out of its way instead), and
+returns to the solver's plans as soon as a solve succeeds. A plan that keeps the object still for ``stall_time`` while motion is commanded (a
 blocked path) ends the run in a recorded safe stop (``done``).
 """
 
@@ -42,6 +43,7 @@ from .candidates import (
     problem_shift,
 )
 from .clearance import ClearanceModel
+from .evasion import evasive_input
 from .problem import MpcProblem, Reference
 from .references import posture_targets, route_reference, route_speed
 from .settings import MpcSettings
@@ -171,6 +173,9 @@ class MpcController(Controller):
         self.failures: dict[str, int] = {}
         self.recoveries = 0
         self.safe_stop_reason = ""
+        #: safe-stop steps that moved away from a moving obstacle (npd_mpc.mpc.evasion)
+        self.evasions = 0
+        self._evading: FloatArray | None = None
         self.candidates: list[Candidate] = []
         self.active: Candidate | None = None
         self._turn = 0
@@ -575,6 +580,7 @@ class MpcController(Controller):
         assert res is not None
         mode = "plan"
         if chosen is not None and applied is not None:
+            self._evading = None
             if self._fallback_steps:
                 self.recoveries += 1
             self._fallback_steps = 0
@@ -599,6 +605,14 @@ class MpcController(Controller):
                 mode = "safe_stop"
                 u = np.zeros(self.team.n_u)
                 self._plan_u = None
+                assert self._x_sign is not None
+                evade = evasive_input(self.world, pr, np.asarray(q, dtype=float), z, t,
+                                      self._x_sign, np.asarray(self.velocity, dtype=float),
+                                      self._evading)
+                if evade is not None:
+                    u[:2] = evade
+                    self.evasions += 1
+                self._evading = evade
             self.fallbacks[mode] += 1
         ref = (applied or self.active or self.candidates[0]).ref
         assert ref is not None
@@ -693,6 +707,7 @@ class MpcController(Controller):
             "fallbacks": dict(self.fallbacks),
             "recoveries": self.recoveries,
             "safe_stop": bool(self.fallbacks["safe_stop"]),
+            "evasive_steps": self.evasions,
             "safe_stop_reason": self.safe_stop_reason,
             "avoidance_mode_share": share,
             "mpc_route": self.route_log.to_dict(),

@@ -337,6 +337,18 @@ class MpcSettings(ValidatedModel):
         description="Control steps the shifted previous plan may be replayed after failed "
         "solves before the controller commands a safe stop (all inputs zero).",
     )
+    evade_speed: float = Field(
+        default=0.5,
+        ge=0.0,
+        description="Object speed [m/s] of the evasive safe stop: with no usable plan, when a "
+        "moving obstacle would touch the standing team within evade_horizon, the team moves "
+        "its object (grasp kept) in the direction that touches latest (npd_mpc.mpc.evasion); "
+        "0 stands still whatever comes.",
+    )
+    evade_horizon: float = Field(
+        default=3.0, gt=0.0,
+        description="Look-ahead of the evasive safe stop's time-to-contact test [s].",
+    )
     max_violation: float = Field(
         default=0.05,
         gt=0.0,
