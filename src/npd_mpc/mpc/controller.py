@@ -13,8 +13,9 @@ Failure handling: a solve that fails, is infeasible, or whose clearance slack ex
 plan for at most ``max_fallback_steps`` control steps, then commands a safe stop (all inputs zero:
 every mode halts and the grasp is kept; when a moving obstacle would come within ``margin`` of the
 standing team, the evasive stop of :mod:`.evasion` moves the object out of its way instead), and
-returns to the solver's plans as soon as a solve succeeds. A plan that keeps the object still for ``stall_time`` while motion is commanded (a
-blocked path) ends the run in a recorded safe stop (``done``).
+returns to the solver's plans as soon as a solve succeeds. A plan that keeps the object still for
+``stall_time`` while motion is commanded (a blocked path) ends the run in a recorded safe stop
+(``done``).
 """
 
 from __future__ import annotations
