@@ -58,6 +58,11 @@ def test_a_standing_team_is_hit_and_an_evading_one_is_not(failing_solves: None) 
     path = out.result.object_path()
     # away from the obstacle's line (x = 0.2 m, 0.3 m radius), back the way the team came
     assert path[-1, 0] < path[0, 0] - 0.5
+    # straight back (the preferred direction keeps the margin: taken, though a diagonal one
+    # would keep more)
+    assert abs(path[-1, 1] - path[0, 1]) < 0.01
+    # and it stops once standing keeps the margin (13 steps, 0.65 m measured), not running on
+    assert m["evasive_steps"] <= 20 and path[-1, 0] > path[0, 0] - 1.0
     speeds = np.hypot(*np.diff(path, axis=0).T) / np.diff(out.result.t[: len(path)])
     assert speeds.max() <= 0.5 + 1e-3  # at most evade_speed [m/s]
 
@@ -80,3 +85,39 @@ def test_directions_are_tried_nearest_the_preferred_first() -> None:
         (round(-math.cos(math.pi / 8), 6), round(-math.sin(math.pi / 8), 6))}
     assert np.allclose(DIRECTIONS[order[-1]], [1.0, 0.0])
     assert list(_order(None)) == list(range(len(DIRECTIONS)))
+
+
+def test_a_direction_that_would_fold_an_arm_is_not_taken(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The arm check: the same state, once as it is (a direction is found) and once with every
+    predicted state but the current one reporting arms folded below mu (none is taken)."""
+    from npd_mpc.mpc.controller import MpcController
+    from npd_mpc.mpc.evasion import evasive_input
+
+    sc = _scenario()
+    team = sc.build_team()
+    world = sc.build_world(team)
+    q0 = sc.q0_array()
+    ctrl = MpcController(team, sc.strategy, world, sc.command_velocity(), solver="osqp")
+    ctrl.reset(0.0, q0)
+    pr = ctrl.problem
+    assert pr is not None and ctrl.model is not None and ctrl._x_sign is not None
+    z0 = ctrl.model.z_from_q(q0)
+    args = (world, pr, q0, z0, 0.0, ctrl._x_sign, sc.command_velocity())
+    v = evasive_input(*args)
+    assert v is not None and np.hypot(*v) == pytest.approx(0.5, abs=1e-12)
+    x_now = pr.arm_x(z0)
+    real = pr.arm_x
+    monkeypatch.setattr(pr, "arm_x", lambda z: real(z) if np.array_equal(z, z0)
+                        else 0.5 * pr.settings.mu * np.sign(x_now))
+    assert evasive_input(*args) is None
+    monkeypatch.setattr(pr, "arm_x", real)
+    # no direction better than standing (every translation as close as standing): stand still
+    monkeypatch.setattr(world, "swept_clearances", lambda *a, **k: np.array([[0.01]]))
+    assert evasive_input(*args) is None
+    # standing keeps the margin (0.1 m > 0.05) though moving would gain more: stand still
+
+    def farther_when_moving(q: Any, disp: Any, *a: Any, **k: Any) -> np.ndarray:
+        return np.array([[0.1 if not np.any(disp) else 0.5]])
+
+    monkeypatch.setattr(world, "swept_clearances", farther_when_moving)
+    assert evasive_input(*args) is None
