@@ -192,10 +192,10 @@ class BatchConfig:
 def check_settings(settings: Mapping[str, Any], strategies: Sequence[str]) -> None:
     """Raise :class:`~npd_mpc.errors.ConfigurationError` unless every setting belongs to one of
     ``strategies`` at least and is valid for each of them that has it."""
-    from .scenario.io import _strategy_from_dict, apply_settings, setting_names, settings_for
+    from .scenario.io import _strategy_from_dict, apply_settings, settings_for
 
     for name in settings:
-        if not any(name.split(".")[0] in setting_names(k) for k in strategies):
+        if not any(settings_for(k, {name: None}) for k in strategies):
             raise ConfigurationError(
                 f"--set {name}: none of the strategies {', '.join(strategies)} has a setting "
                 f"{name.split('.')[0]!r}")

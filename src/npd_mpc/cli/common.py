@@ -35,7 +35,7 @@ def add_settings_option(parser: argparse.ArgumentParser, what: str) -> None:
         "--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
         help=f"set a strategy setting for {what}, e.g. --set step_max_iter=40 --set "
         "qp_solver=piqp (repeatable; VALUE as in TOML, a bare word is a string; a dotted NAME "
-        "reaches a nested table such as guidance.replan_period)")
+        "reaches a nested table such as guidance.max_routes)")
 
 
 def parse_settings(items: list[str] | None) -> dict[str, Any]:
