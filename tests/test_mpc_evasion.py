@@ -121,3 +121,172 @@ def test_a_direction_that_would_fold_an_arm_is_not_taken(monkeypatch: pytest.Mon
 
     monkeypatch.setattr(world, "swept_clearances", farther_when_moving)
     assert evasive_input(*args) is None
+
+
+def _state(sc: Scenario | None = None) -> tuple[Any, ...]:
+    """(world, problem, q0, z0, x_sign, command) of ``sc`` (default :func:`_scenario`) at t = 0."""
+    from npd_mpc.mpc.controller import MpcController
+
+    sc = sc if sc is not None else _scenario()
+    team = sc.build_team()
+    world = sc.build_world(team)
+    q0 = sc.q0_array()
+    ctrl = MpcController(team, sc.strategy, world, sc.command_velocity(), solver="osqp")
+    ctrl.reset(0.0, q0)
+    assert ctrl.problem is not None and ctrl.model is not None and ctrl._x_sign is not None
+    return world, ctrl.problem, q0, ctrl.model.z_from_q(q0), ctrl._x_sign, sc.command_velocity()
+
+
+def _with_obstacle(center: list[float], velocity: list[float]) -> Scenario:
+    data = _scenario().model_dump(mode="json", exclude_none=True)
+    data["obstacles"][0].update(center=center, velocity=velocity)
+    return Scenario.model_validate(data)
+
+
+def test_only_a_moving_obstacle_makes_the_team_evade() -> None:
+    """An obstacle already inside the margin (0.03 m from the object, margin 0.05 m): static, the
+    stop stands (nothing will come closer); moving, it evades; no world, no evasion."""
+    from npd_mpc.mpc.evasion import evasive_input
+
+    world, pr, q0, z0, sign, cmd = _state(_with_obstacle([0.2, 0.78], [0.0, 0.0]))
+    assert world.min_clearance(q0) < pr.settings.margin
+    assert evasive_input(world, pr, q0, z0, 0.0, sign, cmd) is None
+    assert evasive_input(None, pr, q0, z0, 0.0, sign, cmd) is None
+    world, pr, q0, z0, sign, cmd = _state(_with_obstacle([0.2, 0.78], [0.0, -0.5]))
+    assert evasive_input(world, pr, q0, z0, 0.0, sign, cmd) is not None
+
+
+def test_a_moving_obstacle_beyond_the_cutoff_leaves_the_team_standing() -> None:
+    """5 m away at 0.5 m/s: within evade_horizon (3 s) it stays farther than the cut-off, no
+    pair is measured and standing counts as clear."""
+    from npd_mpc.mpc.evasion import evasive_input
+
+    world, pr, q0, z0, sign, cmd = _state(_with_obstacle([0.2, 6.0], [0.0, -0.5]))
+    assert evasive_input(world, pr, q0, z0, 0.0, sign, cmd) is None
+
+
+def test_the_clearance_is_swept_from_now_and_here(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every query translates the team from its current position (displacement 0 at time 0) to
+    evade_horizon * v at evade_horizon, from the current time, with a cut-off beyond the margin."""
+    from npd_mpc.mpc.evasion import evasive_input
+
+    world, pr, q0, z0, sign, cmd = _state()
+    calls: list[tuple[Any, ...]] = []
+    real = world.swept_clearances
+
+    def spy(q: Any, disp: Any, times: Any, t0: float = 0.0, cutoff: float = math.inf) -> Any:
+        calls.append((np.array(disp), np.array(times), t0, cutoff))
+        return real(q, disp, times, t0=t0, cutoff=cutoff)
+
+    monkeypatch.setattr(world, "swept_clearances", spy)
+    v = evasive_input(world, pr, q0, z0, 1.25, sign, cmd)
+    assert v is not None and len(calls) >= 2
+    horizon = pr.settings.evade_horizon
+    for disp, times, t0, cutoff in calls:
+        assert np.array_equal(disp[0], [0.0, 0.0]) and np.array_equal(times, [0.0, horizon])
+        assert t0 == 1.25 and cutoff > pr.settings.margin
+    assert np.allclose(calls[-1][0][1], horizon * v, atol=1e-12)  # the direction taken
+
+
+def test_the_previous_evasive_direction_is_preferred_to_the_way_back() -> None:
+    """Straight down (away from the obstacle coming down) keeps the margin as the way back (-x)
+    does: with it as the previous evasive direction it is kept; without, the team backs off."""
+    from npd_mpc.mpc.evasion import evasive_input
+
+    world, pr, q0, z0, sign, cmd = _state()
+    args = (world, pr, q0, z0, 0.0, sign, cmd)
+    assert np.allclose(evasive_input(*args), [-0.5, 0.0], atol=1e-12)
+    assert np.allclose(evasive_input(*args, last=np.array([0.0, -0.5])), [0.0, -0.5], atol=1e-12)
+
+
+def test_a_refused_first_direction_does_not_end_the_search(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every translation keeps the margin (0.2 m; standing 0.01 m). The first direction tried
+    (the way back) is refused once for each reason in turn (no better than standing, a
+    non-finite rollout, an arm folded below mu): the next one in order is taken each time."""
+    from npd_mpc.mpc.evasion import evasive_input
+
+    world, pr, q0, z0, sign, cmd = _state()
+    order = _order(-np.asarray(cmd, dtype=float))
+    first, second = 0.5 * DIRECTIONS[order[0]], 0.5 * DIRECTIONS[order[1]]
+    args = (world, pr, q0, z0, 0.0, sign, cmd)
+
+    def clear(q: Any, disp: Any, *a: Any, **k: Any) -> np.ndarray:
+        d = np.asarray(disp)[1]
+        worse = not np.any(d) or np.allclose(d, pr.settings.evade_horizon * first)
+        return np.array([[0.01 if worse else 0.2]])
+
+    monkeypatch.setattr(world, "swept_clearances", clear)
+    assert np.allclose(evasive_input(*args), second, atol=1e-12)
+    monkeypatch.setattr(world, "swept_clearances", lambda q, disp, *a, **k: np.array(
+        [[0.2 if np.any(np.asarray(disp)[1]) else 0.01]]))
+    assert np.allclose(evasive_input(*args), first, atol=1e-12)  # nothing refused: the first
+
+    real_rollout, real_x = pr.rollout, pr.arm_x
+    seen: list[bool] = []
+
+    def rollout(z: Any, uu: Any) -> Any:
+        seen.append(np.allclose(uu[0, :2], first))
+        return real_rollout(z, uu)
+
+    monkeypatch.setattr(pr, "rollout", lambda z, uu: real_rollout(z, uu) * (
+        np.nan if np.allclose(uu[0, :2], first) else 1.0))
+    assert np.allclose(evasive_input(*args), second, atol=1e-12)
+    monkeypatch.setattr(pr, "rollout", rollout)
+    x_now = real_x(z0)
+    monkeypatch.setattr(pr, "arm_x", lambda z: real_x(z) if np.array_equal(z, z0) or not seen[-1]
+                        else 0.5 * pr.settings.mu * np.sign(x_now))
+    assert np.allclose(evasive_input(*args), second, atol=1e-12)
+
+
+def test_an_arm_inside_the_band_may_not_fold_further_than_1_mm(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """An arm that starts inside the mu band (X = mu / 2) may end up to 1 mm lower in the rollout
+    (0.5 mm: the evasion is taken), not more (2 mm: refused)."""
+    from npd_mpc.mpc.evasion import evasive_input
+
+    world, pr, q0, z0, sign, cmd = _state()
+    x_now = np.sign(pr.arm_x(z0))
+    half = 0.5 * pr.settings.mu
+    for drop, taken in ((0.5e-3, True), (2e-3, False)):
+        monkeypatch.setattr(pr, "arm_x", lambda z, d=drop: x_now * (
+            half if np.array_equal(z, z0) else half - d))
+        v = evasive_input(world, pr, q0, z0, 0.0, sign, cmd)
+        assert (v is not None) is taken, drop
+
+
+@pytest.mark.parametrize(("center", "velocity"), [([-3.6, 0.0], [1.0, 0.0]),
+                                                  ([0.2, -1.8], [0.0, 1.0])])
+def test_an_obstacle_coming_along_an_axis_is_evaded(center: list[float],
+                                                    velocity: list[float]) -> None:
+    """At 1 m/s along +x from behind the team, and at 1 m/s along +y from below: both moving,
+    both evaded."""
+    from npd_mpc.mpc.evasion import evasive_input
+
+    world, pr, q0, z0, sign, cmd = _state(_with_obstacle(center, velocity))
+    assert evasive_input(world, pr, q0, z0, 0.0, sign, cmd) is not None
+
+
+def test_the_arm_check_starts_at_the_first_predicted_state(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The first direction's rollout folds an arm at its first predicted state only: refused,
+    the next direction is taken."""
+    from npd_mpc.mpc.evasion import evasive_input
+
+    world, pr, q0, z0, sign, cmd = _state()
+    order = _order(-np.asarray(cmd, dtype=float))
+    first, second = 0.5 * DIRECTIONS[order[0]], 0.5 * DIRECTIONS[order[1]]
+    monkeypatch.setattr(world, "swept_clearances", lambda q, disp, *a, **k: np.array(
+        [[0.2 if np.any(np.asarray(disp)[1]) else 0.01]]))
+    real_rollout, real_x = pr.rollout, pr.arm_x
+    folded: list[np.ndarray] = []
+
+    def rollout(z: Any, uu: Any) -> Any:
+        zz = real_rollout(z, uu)
+        if np.allclose(uu[0, :2], first):
+            folded.append(zz[1].copy())
+        return zz
+
+    monkeypatch.setattr(pr, "rollout", rollout)
+    monkeypatch.setattr(pr, "arm_x", lambda z: 0.5 * pr.settings.mu * np.sign(real_x(z0)) if any(
+        np.array_equal(z, f) for f in folded) else real_x(z))
+    assert np.allclose(evasive_input(world, pr, q0, z0, 0.0, sign, cmd), second, atol=1e-12)
+    assert folded  # the first direction was tried

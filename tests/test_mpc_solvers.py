@@ -8,6 +8,8 @@ start. Tolerances: OSQP at eps 1e-9 with polishing reaches 1e-7 on these; IPOPT 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -485,3 +487,156 @@ def test_a_qp_out_of_range_fails_without_reaching_the_solver(
     sub = be._subproblem(None, np.zeros((1, 1)), np.zeros((1, 1)), None, None, timing)
     assert sub.status == "failed" and sub.w is None and "dynamics row" in sub.detail
     assert called == []
+
+
+def test_each_shift_gets_its_own_gather_index_and_no_duals_is_a_no_op() -> None:
+    """One backend shifting by one stage, then by a stage map, then by one again: each result is
+    the one a fresh backend gives for that shift alone (the gather indices are kept per shift);
+    with no stored duals a shift does nothing."""
+    pr, cm, _ = _problem()
+    rng = np.random.default_rng(4)
+    y = rng.standard_normal(pr.n_rows)
+    shifts = (1, np.array([0, 2, 3, 3, 5, 5]), 1)
+    want = []
+    for m in shifts:
+        fresh = OsqpBackend(pr, cm)
+        fresh._y = y.copy()
+        fresh.shift_duals(m)
+        want.append(fresh._y)
+    be = OsqpBackend(pr, cm)
+    for m, w in zip(shifts, want):
+        be._y = y.copy()
+        be.shift_duals(m)
+        assert np.array_equal(be._y, w)
+    assert not np.array_equal(want[0], want[1])
+    empty = OsqpBackend(pr, cm)
+    empty.shift_duals(1)
+    assert empty._y is None
+
+
+class _ScriptedOsqp:
+    """Stands in for the OSQP workspace in OsqpBackend._iterate: records the settings updates
+    and warm starts; the runs' outcomes come from a script (see _scripted)."""
+
+    def __init__(self, cap: int, time_limit: float) -> None:
+        from types import SimpleNamespace
+
+        self.settings = SimpleNamespace(max_iter=cap, rho=0.37, time_limit=time_limit)
+        self.warm: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def update_settings(self, **kw: object) -> None:
+        for k, v in kw.items():
+            setattr(self.settings, k, v)
+
+    def warm_start(self, x: np.ndarray, y: np.ndarray) -> None:
+        self.warm.append((np.array(x, copy=True), np.array(y, copy=True)))
+
+
+def _scripted(outcomes: list[tuple[str, int, float]], y_stored: np.ndarray | None = None,
+              x_value: float = 0.5) -> tuple[OsqpBackend, _ScriptedOsqp, list[dict], object]:
+    """A backend (iteration_cap 100, rescue_cap 400) whose OSQP runs return ``outcomes``
+    (status, iterations, primal residual) in turn, with every primal entry ``x_value``,
+    recording each run's settings."""
+    from types import SimpleNamespace
+
+    pr, cm, _ = _problem()
+    be = OsqpBackend(pr, cm)
+    be.iteration_cap, be.rescue_cap = 100, 400
+    fake = _ScriptedOsqp(100, be.time_limit)
+    be._solver = fake  # type: ignore[assignment]
+    be._y = None if y_stored is None else y_stored.copy()
+    runs: list[dict] = []
+    n = pr.layout.n_w
+
+    def run() -> tuple:
+        raw, iters, prim = outcomes[len(runs)]
+        runs.append(dict(vars(fake.settings)))
+        return raw, iters, prim, np.full(n, x_value), np.full(pr.n_rows, 0.25)
+
+    be._run = run  # type: ignore[method-assign]
+    qp = SimpleNamespace(A=SimpleNamespace(shape=(pr.n_rows, n)))
+    return be, fake, runs, qp
+
+
+def test_the_first_run_starts_from_the_stored_duals_or_from_zero() -> None:
+    pr, _, _ = _problem()
+    y = np.random.default_rng(3).standard_normal(pr.n_rows)
+    x0 = np.full(pr.layout.n_w, 0.1)
+    for stored in (y, None):
+        be, fake, runs, qp = _scripted([("solved", 7, 1e-9)], stored)
+        status, w, iters, prim, _ = be._iterate(qp, x0)
+        assert status == "solved" and iters == 7 and len(runs) == 1
+        assert np.array_equal(fake.warm[0][0], x0)
+        assert np.array_equal(fake.warm[0][1], y if stored is not None else np.zeros(pr.n_rows))
+        assert np.array_equal(be._y, np.full(pr.n_rows, 0.25))  # the answer's duals are kept
+
+
+def test_the_retry_starts_cold_with_the_initial_rho_and_what_is_left() -> None:
+    """A run that fails from stored duals after 30 (then 75) of 100 iterations is retried from
+    the same primal guess and zero duals, with the initial rho, the iterations left (70, then
+    exactly a quarter: 25) and the wall time left; the settings are restored afterwards and the
+    reported iterations are the sum."""
+    pr, _, _ = _problem()
+    x0 = np.full(pr.layout.n_w, 0.1)
+    for used in (30, 75):
+        be, fake, runs, qp = _scripted([("primal infeasible", used, math.inf),
+                                        ("solved", 12, 1e-9)], np.ones(pr.n_rows))
+        status, w, iters, prim, _ = be._iterate(qp, x0)
+        assert status == "solved" and iters == used + 12 and len(runs) == 2
+        retry = runs[1]
+        assert retry["max_iter"] == 100 - used and retry["rho"] == pr.settings.osqp_rho
+        assert 0 < retry["time_limit"] < be.time_limit
+        assert np.array_equal(fake.warm[1][0], x0)
+        assert np.array_equal(fake.warm[1][1], np.zeros(pr.n_rows))
+        assert fake.settings.max_iter == 100 and fake.settings.time_limit == be.time_limit
+
+
+def test_the_rescue_goes_on_to_rescue_cap_and_is_counted() -> None:
+    """Stopped at iteration_cap with the constraints not holding to 10 eps (no stored duals, so
+    no retry): the same run goes on for rescue_cap minus the iterations used, within the wall
+    time left; settings restored, iterations summed, every rescue counted."""
+    be, fake, runs, qp = _scripted([("maximum iterations reached", 100, 1.0), ("solved", 40, 1e-9),
+                                    ("maximum iterations reached", 100, 1.0), ("solved", 5, 1e-9)])
+    x0 = np.zeros(be.problem.layout.n_w)
+    status, w, iters, prim, _ = be._iterate(qp, x0)
+    assert status == "solved" and iters == 140 and be.rescues == 1
+    assert runs[1]["max_iter"] == 300 and 0 < runs[1]["time_limit"] < be.time_limit
+    assert fake.settings.max_iter == 100 and fake.settings.time_limit == be.time_limit
+    be._y = None  # (no retry from cold duals on the second solve either)
+    assert be._iterate(qp, x0)[2] == 105 and be.rescues == 2
+    assert be.budget_stops == 0  # both ended solved
+
+
+def test_an_iterate_within_the_accepted_residual_is_kept_and_budget_stops_counted() -> None:
+    """At the cap with the primal residual exactly 10 osqp_eps: kept ('inaccurate'), no rescue;
+    each such stop counts."""
+    pr, _, _ = _problem()
+    acc = 10.0 * pr.settings.osqp_eps
+    be, fake, runs, qp = _scripted([("maximum iterations reached", 100, acc)] * 2)
+    x0 = np.zeros(pr.layout.n_w)
+    for k in (1, 2):
+        status, w, iters, prim, _ = be._iterate(qp, x0)
+        assert np.array_equal(be._y, np.full(pr.n_rows, 0.25))  # its duals kept for the next
+        be._y = None
+        assert status == "inaccurate" and w is not None and iters == 100
+        assert be.rescues == 0 and be.budget_stops == k and len(runs) == k
+
+
+def test_a_wall_time_stop_counts_and_a_non_finite_answer_fails() -> None:
+    """OSQP stopped by its time limit with the constraints not holding: failed, counted as a
+    budget stop, not rescued (the time is gone); 'solved', or stopped within the accepted
+    residual, with a non-finite primal: failed, and the stored duals dropped."""
+    be, fake, runs, qp = _scripted([("run time limit reached", 60, 1.0)])
+    x0 = np.zeros(be.problem.layout.n_w)
+    status, w, iters, prim, detail = be._iterate(qp, x0)
+    assert status == "failed" and w is None and iters == 60 and len(runs) == 1
+    assert be.budget_stops == 1 and be.rescues == 0 and "time limit" in detail
+    assert be._y is None  # no duals kept from a failed solve
+    be, fake, runs, qp = _scripted([("solved", 5, 1e-9)], np.ones(be.problem.n_rows),
+                                   x_value=math.nan)
+    status, w, iters, prim, _ = be._iterate(qp, x0)
+    assert status == "failed" and w is None and be._y is None
+    acc = 10.0 * be.problem.settings.osqp_eps  # a kept iterate, were it finite
+    be, fake, runs, qp = _scripted([("maximum iterations reached", 100, acc)], x_value=math.nan)
+    status, w, iters, prim, _ = be._iterate(qp, x0)
+    assert status == "failed" and w is None and be._y is None

@@ -42,7 +42,6 @@ class IpoptBackend(Backend):
         #: a safety net against runaway solves (an infeasible start took seconds per step)
         self.time_limit = 10 * qp_time_limit(problem.settings, candidates) if realtime else None
         self._build()
-        self._x: FloatArray | None = None
         self._lam_g: FloatArray | None = None
         self._lam_x: FloatArray | None = None
 
@@ -127,7 +126,7 @@ class IpoptBackend(Backend):
 
     def reset(self) -> None:
         """Forget the warm start."""
-        self._x = self._lam_g = self._lam_x = None
+        self._lam_g = self._lam_x = None
 
     def shift_duals(self, m: int | np.ndarray) -> None:
         """Shift the stored multipliers by ``m`` stages, or by the stage map ``m`` (H,) (the
@@ -218,7 +217,6 @@ class IpoptBackend(Backend):
         else:
             status = "failed"
         if status in ("solved", "inaccurate") and np.all(np.isfinite(x)):
-            self._x = x.copy()
             self._lam_g = np.asarray(sol["lam_g"]).ravel().copy()
             self._lam_x = np.asarray(sol["lam_x"]).ravel().copy()
             return Subsolution(status, x, iters, viol, f"IPOPT: {raw}")

@@ -98,7 +98,6 @@ class OsqpBackend(Backend):
         self._solver: osqp.OSQP | None = None
         self._pattern: tuple[np.ndarray, ...] | None = None
         self._pattern_of: tuple[np.ndarray, ...] = ()
-        self._x: FloatArray | None = None
         self._y: FloatArray | None = None
         self._shift_perms: dict[int | bytes, np.ndarray] = {}
         s = problem.settings
@@ -143,7 +142,7 @@ class OsqpBackend(Backend):
         """Drop the OSQP workspace and warm-start data."""
         self._solver = None
         self._pattern = None
-        self._x = self._y = None
+        self._y = None
 
     def shift_duals(self, m: int | np.ndarray) -> None:
         """Shift the stored dual variables by ``m`` stages, or by the stage map ``m`` (H,)
@@ -290,7 +289,6 @@ class OsqpBackend(Backend):
         w = None
         if status in ("solved", "inaccurate") and x is not None and np.isfinite(x).all():
             w = np.array(x, dtype=float)
-            self._x = w
             self._y = np.array(y, dtype=float)
         elif status in ("solved", "inaccurate"):
             status = "failed"
