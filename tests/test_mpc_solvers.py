@@ -448,6 +448,22 @@ def test_osqp_alpha_reaches_the_workspace_and_changes_the_iterations() -> None:
     assert iters[1.6] != iters[1.0], iters
 
 
+def test_scaled_termination_reaches_the_workspace_and_changes_the_iterations() -> None:
+    """osqp_scaled_termination is OSQP's scaled_termination: set in the settings, it is the
+    workspace's, and on a QP near the obstacle the test on the equilibrated residuals stops at
+    another iteration than the test on the original's, both answers solved."""
+    pr, cm, z0, ref, zbar, ubar = _near_obstacle()
+    iters = {}
+    for scaled in (False, True):
+        be = OsqpBackend(MpcProblem(pr.model, pr.settings.model_copy(
+            update={"osqp_scaled_termination": scaled}), horizon=12), cm)
+        res = be.solve(z0, 0.0, ref, zbar, ubar, iterations=1)
+        assert res.ok and be._solver is not None
+        assert bool(be._solver.settings.scaled_termination) is scaled
+        iters[scaled] = res.iterations
+    assert iters[False] != iters[True], iters
+
+
 @pytest.mark.parametrize("solver", ["osqp", "piqp"])
 def test_a_qp_out_of_range_fails_without_reaching_the_solver(
         solver: str, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -116,6 +116,7 @@ class OsqpBackend(Backend):
             "check_termination": 5,
             "polishing": s.osqp_polish,
             "check_dualgap": s.osqp_dualgap,
+            "scaled_termination": s.osqp_scaled_termination,
             "warm_starting": True,
         }
         #: largest primal residual of an iterate accepted when the budget runs out

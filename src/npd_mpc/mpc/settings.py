@@ -294,6 +294,15 @@ class MpcSettings(ValidatedModel):
         "which re-runs them; one pass conditions these QPs about as well as OSQP's default 10 "
         "(same outcomes on the batch families, ~10 % less time per run); 0 is much slower.",
     )
+    osqp_scaled_termination: bool = Field(
+        default=False,
+        description="OSQP's scaled_termination: test the residuals of the equilibrated QP (after "
+        "its Ruiz scaling) instead of the original's. On, bench-standard's recorded QPs and those "
+        "of four generated runs took fewer ADMM iterations on the hard steps (p95 61 -> 45 on "
+        "the bench), but on 320 generated runs (seeds 7, 13, 29, 31) 316 against 314 arrived with "
+        "1 contact against 0 (clutter-s31-0011, -0.010 m) and 301 against 305 runs within the "
+        "step-tail targets: off.",
+    )
     osqp_rho_interval: int = Field(
         default=50, ge=1, description="OSQP adaptive_rho_interval (fixed: deterministic runs)."
     )
