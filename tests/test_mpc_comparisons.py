@@ -227,3 +227,44 @@ def test_comparisons_are_solved_towards_the_same_goal_as_the_active_candidate(mo
     for k, targets in per_call.items():
         assert all(tg is not None for tg in targets), k
         assert all(np.array_equal(tg, targets[0]) for tg in targets), k
+
+
+def test_when_the_active_candidate_fails_only_fresh_plans_are_applied(monkeypatch) -> None:
+    """A tall cylinder on the line (two detours stay candidates). From call 10 on, in every step
+    where a comparison finishes usable, the active candidate's solve is made unusable: the step
+    then solves the other candidates afresh and applies one of those, never the comparison that
+    finished (solved from an earlier state)."""
+    orig = MpcController._compare
+    state = {"n": 0, "failed": 0}
+
+    def compare(self, due, full, z, t, target):
+        finished = orig(self, due, full, z, t, target)
+        if state["n"] >= 10 and any(c.usable for c in finished):
+            for c in full:
+                c.usable = False
+            state["failed"] += 1
+        return finished
+
+    monkeypatch.setattr(MpcController, "_compare", compare)
+    sc = _scenario(tall=True)
+    ctrl = build_mpc_controller(sc, "osqp")
+    plans = []
+
+    class Counting:
+        def reset(self, t0, q0):
+            ctrl.reset(t0, q0)
+
+        def __call__(self, t, q):
+            u = ctrl(t, q)
+            if state["n"] >= 10 and ctrl.info()["mode"] == "plan":
+                plans.append((t, ctrl.active.solved_at))
+            state["n"] += 1
+            return u
+
+        def __getattr__(self, name):
+            return getattr(ctrl, name)
+
+    _run(sc, Counting(), 4.0)
+    assert state["failed"] >= 2 and len(plans) >= 10
+    for t, solved_at in plans:
+        assert math.isclose(solved_at, t, abs_tol=1e-9), (t, solved_at)

@@ -290,3 +290,26 @@ def test_the_arm_check_starts_at_the_first_predicted_state(monkeypatch: pytest.M
         np.array_equal(z, f) for f in folded) else real_x(z))
     assert np.allclose(evasive_input(world, pr, q0, z0, 0.0, sign, cmd), second, atol=1e-12)
     assert folded  # the first direction was tried
+
+
+def test_the_controller_hands_each_evasion_its_previous_direction(
+        failing_solves: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """In the closed loop of the first test, every call of the evasive stop gets the direction
+    the previous call returned (None after a standing step): what keeps it from dithering."""
+    from npd_mpc.mpc import controller
+
+    real = controller.evasive_input
+    calls: list[tuple[Any, Any]] = []
+
+    def spy(*args: Any, **kw: Any) -> Any:
+        last = kw["last"] if "last" in kw else (args[7] if len(args) > 7 else None)
+        v = real(*args, **kw)
+        calls.append((None if last is None else np.array(last), None if v is None else np.array(v)))
+        return v
+
+    monkeypatch.setattr(controller, "evasive_input", spy)
+    out = run_scenario(_scenario(), "mpc-osqp", figures=False)
+    assert out.metrics["evasive_steps"] > 1 and len(calls) > out.metrics["evasive_steps"]
+    for (_, before), (last, _) in zip(calls, calls[1:]):
+        assert (before is None and last is None) or (
+            before is not None and last is not None and np.array_equal(before, last))
