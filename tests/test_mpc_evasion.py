@@ -90,19 +90,10 @@ def test_directions_are_tried_nearest_the_preferred_first() -> None:
 def test_a_direction_that_would_fold_an_arm_is_not_taken(monkeypatch: pytest.MonkeyPatch) -> None:
     """The arm check: the same state, once as it is (a direction is found) and once with every
     predicted state but the current one reporting arms folded below mu (none is taken)."""
-    from npd_mpc.mpc.controller import MpcController
     from npd_mpc.mpc.evasion import evasive_input
 
-    sc = _scenario()
-    team = sc.build_team()
-    world = sc.build_world(team)
-    q0 = sc.q0_array()
-    ctrl = MpcController(team, sc.strategy, world, sc.command_velocity(), solver="osqp")
-    ctrl.reset(0.0, q0)
-    pr = ctrl.problem
-    assert pr is not None and ctrl.model is not None and ctrl._x_sign is not None
-    z0 = ctrl.model.z_from_q(q0)
-    args = (world, pr, q0, z0, 0.0, ctrl._x_sign, sc.command_velocity())
+    world, pr, q0, z0, sign, cmd = _state()
+    args = (world, pr, q0, z0, 0.0, sign, cmd)
     v = evasive_input(*args)
     assert v is not None and np.hypot(*v) == pytest.approx(0.5, abs=1e-12)
     x_now = pr.arm_x(z0)
