@@ -656,3 +656,63 @@ def test_a_wall_time_stop_counts_and_a_non_finite_answer_fails() -> None:
     be, fake, runs, qp = _scripted([("maximum iterations reached", 100, acc)], x_value=math.nan)
     status, w, iters, prim, _ = be._iterate(qp, x0)
     assert status == "failed" and w is None and be._y is None
+
+
+def test_an_untimed_solve_has_no_wall_time_limit_and_a_timed_one_gets_it_back() -> None:
+    """``timed = False`` (the solves before the first step and of new candidates): OSQP runs
+    with no time limit, a retry gets what is left of none; the next timed solve runs with
+    ``time_limit`` again."""
+    from npd_mpc.mpc.osqp_ import NO_TIME_LIMIT
+
+    pr, _, _ = _problem()
+    x0 = np.zeros(pr.layout.n_w)
+    be, fake, runs, qp = _scripted([("primal infeasible", 30, math.inf), ("solved", 12, 1e-9),
+                                    ("solved", 5, 1e-9)], np.ones(pr.n_rows))
+    assert be.timed and be.time_limit < 1.0
+    be.timed = False
+    assert be._iterate(qp, x0)[0] == "solved"
+    assert runs[0]["time_limit"] == NO_TIME_LIMIT
+    assert 0.99 * NO_TIME_LIMIT < runs[1]["time_limit"] <= NO_TIME_LIMIT  # the retry
+    assert fake.settings.time_limit == NO_TIME_LIMIT
+    be.timed = True
+    assert be._iterate(qp, x0)[0] == "solved" and runs[2]["time_limit"] == be.time_limit
+
+
+def test_the_first_plan_is_solved_by_iterations_not_by_the_wall_clock() -> None:
+    """A run's first plan (and a new candidate's first solve) is bounded by the iteration cap
+    alone: with a wall-time budget far too short for any QP (qp_budget 1e-4 of 0.1 s: 10 us)
+    it still converges, with the same ADMM iterations in two controllers (a wall-time stop
+    there made batch runs differ from run to run); the control steps have the budget."""
+    sc = load_scenario("bench-standard")
+    team = sc.build_team()
+    world = sc.build_world(team)
+    seen: list[tuple[bool, float, str, int]] = []
+    for guided in (False, True):
+        st = sc.strategy.model_copy(update={"guided": guided, "qp_budget": 1e-4})
+        first: list[list[tuple[str, int]]] = []
+        for _ in range(2):
+            ctrl = MpcController(team, st, world, sc.command_velocity(), solver="osqp")
+            log: list[tuple[str, int]] = []
+            orig = OsqpBackend._iterate
+
+            def spy(be, qp, x0, ctrl=ctrl, log=log, orig=orig):  # type: ignore[no-untyped-def]
+                out = orig(be, qp, x0)
+                seen.append((ctrl._warming, float(be._solver.settings.time_limit), out[0],
+                             out[2]))
+                if ctrl._warming:
+                    log.append((out[0], out[2]))
+                return out
+
+            OsqpBackend._iterate = spy  # type: ignore[method-assign]
+            try:
+                ctrl(0.0, sc.q0_array())
+                ctrl(0.1, sc.q0_array())
+            finally:
+                OsqpBackend._iterate = orig  # type: ignore[method-assign]
+            first.append(log)
+        assert first[0] and first[0] == first[1]
+        assert all(status == "solved" for status, _ in first[0])
+    warm = [s for s in seen if s[0]]
+    steps = [s for s in seen if not s[0]]
+    assert warm and all(limit >= 1e9 for _, limit, _, _ in warm)
+    assert steps and all(limit < 1e-4 for _, limit, _, _ in steps)

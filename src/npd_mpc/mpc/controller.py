@@ -383,6 +383,9 @@ class MpcController(Controller):
             c.backend.iteration_cap = (s.alternative_max_iter if compare_only else
                                        s.osqp_max_iter if self._warming else s.step_max_iter)
             c.backend.retry = not compare_only  # type: ignore[attr-defined]
+            # before the first step and for a new candidate the iteration cap alone bounds the
+            # solve: a wall-time stop there made runs differ from run to run
+            c.backend.timed = not self._warming  # type: ignore[attr-defined]
         ref = self._reference(c, z, target)
         default = np.zeros((pr.horizon, self.team.n_u))
         default[:, :2] = ref.v_ref

@@ -16,7 +16,11 @@ a retry from cold duals included (in closed loop ``step_max_iter`` for the activ
 ``alternative_max_iter`` for a comparison; offline ``osqp_max_iter``), and every QP has
 :func:`qp_time_limit` seconds of wall time (``qp_budget`` of the solve period, shared by the
 ``candidates`` QPs of a closed-loop step). The iteration cap bounds a step deterministically; the
-wall-time limit only guards a loaded machine. When a solve stops at the budget its iterate is
+wall-time limit only guards a loaded machine. The solves outside the control steps (a run's
+first plan, a new candidate's first solve: :attr:`OsqpBackend.timed` off) have no wall-time
+limit, only the iteration cap (``osqp_max_iter``): a first plan of a large team takes longer
+than a step's share of the period, and stopped by the wall clock it made runs differ from run to
+run. When a solve stops at the budget its iterate is
 used only if its primal residual is within ``10 * osqp_eps`` (the clearance rows are backed off
 by ``osqp_eps``, so the plan's clearances hold to that order): status ``inaccurate``; otherwise
 the solve fails and the controller replays its shifted previous plan or stops safely, except the
@@ -64,6 +68,10 @@ _STATUS = {
 }
 
 
+#: OSQP's own default time limit [s] (none in practice)
+NO_TIME_LIMIT = 1e10
+
+
 def qp_time_limit(settings: MpcSettings, candidates: int = 1) -> float:
     """Wall-time budget of one QP solve [s]: ``qp_budget`` of the closed-loop solve period
     (``solve_period``, default the prediction step), shared by ``candidates`` QPs per step."""
@@ -101,7 +109,7 @@ class OsqpBackend(Backend):
         self._y: FloatArray | None = None
         self._shift_perms: dict[int | bytes, np.ndarray] = {}
         s = problem.settings
-        self.time_limit = qp_time_limit(s, candidates) if realtime else 1e10
+        self.time_limit = qp_time_limit(s, candidates) if realtime else NO_TIME_LIMIT
         self.options = {
             "verbose": False,
             "eps_abs": s.osqp_eps,
@@ -134,6 +142,10 @@ class OsqpBackend(Backend):
         self.retry = True
         #: the most ADMM iterations a solve stopped by ``iteration_cap`` may go on to
         self.rescue_cap = int(s.osqp_max_iter)
+        #: whether the next solve has the wall-time budget ``time_limit`` (the closed-loop MPC
+        #: lifts it for the solves before the first step and of new candidates, which the
+        #: iteration cap bounds: a wall-time stop would make the run depend on the machine)
+        self.timed = realtime
         #: solves that went on past ``iteration_cap``
         self.rescues = 0
         #: OSQP solves whose answer was polished (``osqp_polish``): exact QP solutions
@@ -252,23 +264,26 @@ class OsqpBackend(Backend):
         solver = self._solver
         assert solver is not None
         n_rows = qp.A.shape[0]
+        limit = self.time_limit if self.timed else NO_TIME_LIMIT
         if int(solver.settings.max_iter) != self.iteration_cap:
             solver.update_settings(max_iter=self.iteration_cap)
+        if float(solver.settings.time_limit) != limit:
+            solver.update_settings(time_limit=limit)
         solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(n_rows))
         raw, iters, prim, x, y = self._run()
-        left = self.time_limit - (time.perf_counter() - t_start)
+        left = limit - (time.perf_counter() - t_start)
         spare = self.iteration_cap - iters
         if (_STATUS.get(raw) != "solved" and self._y is not None and self.retry
-                and left > 0.25 * self.time_limit and spare >= 0.25 * self.iteration_cap):
+                and left > 0.25 * limit and spare >= 0.25 * self.iteration_cap):
             # stale duals or an adapted rho can stall ADMM: retry once from the primal guess
             # alone with the initial rho, within what is left of the budget
             solver.update_settings(rho=self.problem.settings.osqp_rho, time_limit=left,
                                    max_iter=spare)
             solver.warm_start(x=x0, y=np.zeros(n_rows))
             raw, more, prim, x, y = self._run()
-            solver.update_settings(time_limit=self.time_limit, max_iter=self.iteration_cap)
+            solver.update_settings(time_limit=limit, max_iter=self.iteration_cap)
             iters += more
-        left = self.time_limit - (time.perf_counter() - t_start)
+        left = limit - (time.perf_counter() - t_start)
         if (raw == "maximum iterations reached" and self.retry and left > 0
                 and not (math.isfinite(prim) and prim <= self.accept_residual)
                 and self.rescue_cap > iters):
@@ -279,7 +294,7 @@ class OsqpBackend(Backend):
             # fallback step, was measured and dropped: see MpcSettings.step_max_iter)
             solver.update_settings(max_iter=self.rescue_cap - iters, time_limit=left)
             raw, more, prim, x, y = self._run()
-            solver.update_settings(time_limit=self.time_limit, max_iter=self.iteration_cap)
+            solver.update_settings(time_limit=limit, max_iter=self.iteration_cap)
             iters += more
             self.rescues += 1
         status = _STATUS.get(raw)

@@ -406,7 +406,8 @@ class MpcSettings(ValidatedModel):
         "fraction of the solve period (solve_period, default step): by default a step's QPs "
         "never take longer than the period; each of a step's candidate QPs gets an equal share "
         "as OSQP's time limit (wall clock: hit only on a loaded machine or a hard QP, where "
-        "runs then depend on the machine). A solve stopped by it (or by "
+        "runs then depend on the machine; not the solves before the first step or of a new "
+        "candidate, which osqp_max_iter bounds). A solve stopped by it (or by "
         "step_max_iter) keeps its iterate only if the constraints hold to 10 osqp_eps, else "
         "the controller falls back to its shifted plan or a safe stop.",
     )
