@@ -678,7 +678,8 @@ def test_an_untimed_solve_has_no_wall_time_limit_and_a_timed_one_gets_it_back() 
     assert be._iterate(qp, x0)[0] == "solved" and runs[2]["time_limit"] == be.time_limit
 
 
-def test_the_first_plan_is_solved_by_iterations_not_by_the_wall_clock() -> None:
+def test_the_first_plan_is_solved_by_iterations_not_by_the_wall_clock(
+        monkeypatch: pytest.MonkeyPatch) -> None:
     """A run's first plan (and a new candidate's first solve) is bounded by the iteration cap
     alone: with a wall-time budget far too short for any QP (qp_budget 1e-4 of 0.1 s: 10 us)
     it still converges, with the same ADMM iterations in two controllers (a wall-time stop
@@ -703,12 +704,10 @@ def test_the_first_plan_is_solved_by_iterations_not_by_the_wall_clock() -> None:
                     log.append((out[0], out[2]))
                 return out
 
-            OsqpBackend._iterate = spy  # type: ignore[method-assign]
-            try:
-                ctrl(0.0, sc.q0_array())
-                ctrl(0.1, sc.q0_array())
-            finally:
-                OsqpBackend._iterate = orig  # type: ignore[method-assign]
+            monkeypatch.setattr(OsqpBackend, "_iterate", spy)
+            ctrl(0.0, sc.q0_array())
+            ctrl(0.1, sc.q0_array())
+            monkeypatch.undo()
             first.append(log)
         assert first[0] and first[0] == first[1]
         assert all(status == "solved" for status, _ in first[0])
