@@ -1,9 +1,10 @@
 """The guided MPC's comparisons spread over control steps (MpcController._compare).
 
-A candidate solved only for comparison runs in three phases, one per control step: its
-reference, rollout and clearance rows; its QP set up in OSQP (linearisation, matrix update,
-factorisation); its iterations and score. So a step carries the active candidate's whole solve
-plus at most one phase of one comparison, which bounds the step time (issue #11). A switch that
+A candidate solved only for comparison runs in phases, one per control step: its reference,
+rollout and clearance rows; its linearisation; its QP set up in OSQP (matrix update,
+factorisation); its ADMM iterations, ``alternative_phase_iterations`` at a time, and its score.
+So a step carries the active candidate's whole solve plus at most one phase of one comparison,
+which bounds the step time (issue #11). A switch that
 a comparison wins applies the active candidate's plan (solved in that step) once; the next step
 solves the new route in full and applies it.
 """
@@ -53,6 +54,11 @@ class _Spy:
         events: list[tuple[Any, str]] = []
         self._events = events
         rows, load, iterate = ClearanceModel.rows, OsqpBackend._load, OsqpBackend._iterate
+        run = OsqpBackend._run
+        #: each phase of a comparison's iterations: (backend, ADMM iterations, OSQP status)
+        self.admm: list[list[tuple[Any, int, str]]] = []
+        admm: list[tuple[Any, int, str]] = []
+        self._admm = admm
         replan = MpcController._replan
         quiet = {"on": False}  # a guidance re-plan's warm-up solves are timed apart
 
@@ -79,11 +85,19 @@ class _Spy:
             note(b, "iterate")
             return iterate(b, *a, **k)
 
+        def spy_run(b):
+            out = run(b)
+            if b.phase_iterations and not b.retry and not quiet["on"]:  # a comparison's phase
+                note(b, "admm")
+                admm.append((b, out[1], out[0]))
+            return out
+
         monkeypatch.setattr(MpcController, "_replan", spy_replan)
 
         monkeypatch.setattr(ClearanceModel, "rows", spy_rows)
         monkeypatch.setattr(OsqpBackend, "_load", spy_load)
         monkeypatch.setattr(OsqpBackend, "_iterate", spy_iterate)
+        monkeypatch.setattr(OsqpBackend, "_run", spy_run)
 
     def reset(self, t0, q0) -> None:
         self.ctrl.reset(t0, q0)
@@ -92,7 +106,9 @@ class _Spy:
         if self.before is not None:
             self.before(len(self.calls))
         self._events.clear()
+        self._admm.clear()
         u = self.ctrl(t, q)
+        self.admm.append(list(self._admm))
         for c in self.ctrl.candidates:
             self.owner[id(c.backend.clearance)] = (c.backend.clearance, c.backend)
         self.calls.append(list(self._events))
@@ -127,9 +143,13 @@ def test_a_step_carries_one_whole_solve_and_at_most_one_comparison_phase(monkeyp
     spy = _Spy(monkeypatch, build_mpc_controller(sc, "osqp"))
     res = _run(sc, spy, 6.0)
     assert res.status == "completed"
+    st = sc.strategy
+    chunk, cap = st.alternative_phase_iterations, st.alternative_max_iter
     whole = ["rows", "load", "iterate"]
     started: dict[int, int] = {}
-    finished = 0
+    loaded: dict[int, int] = {}
+    done: dict[int, int] = {}  # ADMM iterations so far
+    finished = split = 0
     for k, info in enumerate(res.info):
         work = spy.work(k)
         full = [b for b, w in work.items() if w == whole]
@@ -137,22 +157,35 @@ def test_a_step_carries_one_whole_solve_and_at_most_one_comparison_phase(monkeyp
         assert len(parts) <= 1 and all(len(w) == 1 for w in parts.values()), (k, work)
         if len(full) > 1:  # every candidate solved: the active one was not usable
             assert info["candidates_solved"] == len(full) and not parts
+        counted = info["candidates_solved"] - len(full)
         for b, (what,) in parts.items():
             if what == "rows":
-                started[b] = k
-            elif what == "load":
-                assert started.get(b) == k - 1
-            else:  # the comparison ends two steps after it started, and is counted then
-                assert started.pop(b) == k - 2
-                assert info["candidates_solved"] == len(full) + 1
-                finished += 1
+                started[b], done[b] = k, 0
+                assert counted == 0
+            elif what == "load":  # the linearisation in the step between
+                assert started.get(b) == k - 2 and counted == 0
+                loaded[b] = k
+            else:  # iterations, at most ``chunk`` a step, up to the cap
+                ((its, raw),) = [(n, r) for who, n, r in spy.admm[k] if id(who) == b]
+                assert loaded[b] == k - 1 - done[b] // chunk
+                assert its <= chunk and done[b] + its <= cap
+                done[b] += its
+                stopped = raw in ("maximum iterations reached", "solved inaccurate")
+                # it goes on only when a phase's iterations, not convergence, stopped it
+                assert bool(counted) == (done[b] == cap or not stopped or its < chunk), (k, raw)
+                if counted:
+                    split += done[b] > chunk
+                    finished += 1
+                    del started[b], loaded[b]
     assert finished >= 5, finished  # the bench's detours are compared all along
+    assert split >= 1, split  # and at least one comparison's iterations took several steps
 
 
 def test_a_switch_won_by_a_comparison_applies_at_the_next_solve(monkeypatch) -> None:
-    """A tall cylinder on the line, so that both detours stay candidates. From call 10 the
-    active route's score is made 100 s worse: the next comparisons
-    win, and once ``switch_confirm`` of them have, the controller switches. In that step the
+    """A tall cylinder on the line, so that both detours stay candidates. From call 2 the
+    active route's score is made 100 s worse (early: a comparison takes six steps, and the
+    detours retire once the cylinder is passed): the next comparisons win, and once
+    ``switch_confirm`` of them have, the controller switches. In that step the
     old route's plan (solved then) is applied and recorded; the next step solves the new route
     and applies its fresh plan; the route log records the switch then, with its reason."""
     orig = MpcController._score
@@ -160,7 +193,7 @@ def test_a_switch_won_by_a_comparison_applies_at_the_next_solve(monkeypatch) -> 
 
     def score(self, c, res, ref):
         value = orig(self, c, res, ref)
-        if state["n"] >= 10 and self.active is not None:
+        if state["n"] >= 2 and self.active is not None:
             state["victim"] = state["victim"] or self.active.label
             if c.label == state["victim"]:
                 value += 100.0
@@ -173,7 +206,7 @@ def test_a_switch_won_by_a_comparison_applies_at_the_next_solve(monkeypatch) -> 
     res = _run(sc, spy, 4.0)
     victim = state["victim"]
     assert victim is not None
-    k = next(i for i, a in enumerate(spy.active) if i >= 10 and a != victim)
+    k = next(i for i, a in enumerate(spy.active) if i >= 2 and a != victim)
     new = spy.active[k]
     info, pred = res.info[k], spy.predictions[k]
     assert info["mode"] == "plan" and info["route"] == victim == pred.route

@@ -187,6 +187,68 @@ def test_a_solve_stopped_by_the_step_budget_goes_on_when_nothing_is_usable() -> 
     assert compare.rescues == 0 and iters == 10 and status == "failed" and w is None
 
 
+def test_a_comparison_iterates_in_phases_that_continue_one_solve() -> None:
+    """A comparison's QP (no retry) with ``phase_iterations`` set runs its ADMM iterations that
+    many at a time, pausing between them; OSQP goes on from its own iterate, so the answer, its
+    iterations and the stored duals are those of the same QP solved in one phase (to 1e-12:
+    the same arithmetic). The iteration cap is back for the next solve, also when the
+    comparison is dropped between phases."""
+    pr, cm, z0 = _problem(osqp_eps=1e-12)  # beyond reach in 60 iterations: all are run
+    rng = np.random.default_rng(3)
+    n = 14
+    pattern = np.eye(n, dtype=bool) | (rng.uniform(size=(n, n)) < 0.3)
+    qp = _equality_qp(rng, n, 6, pattern | pattern.T)
+    answers = []
+    for chunk in (0, 10, 7):
+        be = OsqpBackend(pr, cm)
+        be.iteration_cap, be.retry, be.phase_iterations = 60, False, chunk
+        be._load(qp)
+        runs, real = [], be._run
+
+        def run(real=real, runs=runs, be=be):
+            out = real()
+            runs.append(out[1])
+            return out
+
+        be._run = run
+        phases = be._iterate_phases(qp, np.zeros(n))
+        pauses = 0
+        while True:
+            try:
+                next(phases)
+                pauses += 1
+            except StopIteration as done:
+                status, w, iters, prim, detail = done.value
+                break
+        # stopped by the cap, never by a phase's end
+        assert detail in ("OSQP: maximum iterations reached", "OSQP: solved inaccurate")
+        assert iters == 60 and sum(runs) == 60
+        if chunk:
+            assert max(runs) <= chunk and pauses == len(runs) - 1 == math.ceil(60 / chunk) - 1
+        else:
+            assert pauses == 0 and runs == [60]
+        assert int(be._solver.settings.max_iter) == 60
+        answers.append((w, be._y, prim))
+    for w, y, prim in answers[1:]:
+        np.testing.assert_allclose(w, answers[0][0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(y, answers[0][1], rtol=0, atol=1e-12)
+        assert math.isclose(prim, answers[0][2], rel_tol=1e-9)
+    # dropped after its first phase: the cap is restored for the backend's next solve
+    be = OsqpBackend(pr, cm)
+    be.iteration_cap, be.retry, be.phase_iterations = 60, False, 10
+    be._load(qp)
+    phases = be._iterate_phases(qp, np.zeros(n))
+    next(phases)
+    assert int(be._solver.settings.max_iter) == 10
+    phases.close()
+    assert int(be._solver.settings.max_iter) == 60
+    # the active candidate's solve (with its retry) is never split
+    be.retry = True
+    phases = be._iterate_phases(qp, np.zeros(n))
+    with pytest.raises(StopIteration):
+        next(phases)
+
+
 def test_a_closed_loop_step_stops_at_step_max_iter() -> None:
     """bench-standard, plain MPC with a tight OSQP tolerance (1e-6) and step_max_iter = 12 (and
     no room to go on: osqp_max_iter = 12 too): no step's QP takes more than 12 ADMM iterations; a step that stops there without its

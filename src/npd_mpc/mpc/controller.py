@@ -383,6 +383,8 @@ class MpcController(Controller):
             c.backend.iteration_cap = (s.alternative_max_iter if compare_only else
                                        s.osqp_max_iter if self._warming else s.step_max_iter)
             c.backend.retry = not compare_only  # type: ignore[attr-defined]
+            c.backend.phase_iterations = (  # type: ignore[attr-defined]
+                s.alternative_phase_iterations if compare_only else 0)
             # before the first step and for a new candidate the iteration cap alone bounds the
             # solve: a wall-time stop there made runs differ from run to run
             c.backend.timed = not self._warming  # type: ignore[attr-defined]

@@ -1,8 +1,11 @@
 """OSQP backend: sequential QPs with a fixed sparsity pattern, set up once and updated per solve.
 
-A solve runs in two phases (:meth:`OsqpBackend._subproblem_phases`): the QP set up (assembled,
-its vectors and matrix values updated, the KKT matrix refactorised), then the ADMM iterations;
-the guided MPC runs a comparison's phases in successive control steps.
+A solve runs in phases (:meth:`OsqpBackend._subproblem_phases`): the QP assembled (the
+linearisation), set up (its vectors and matrix values updated, the KKT matrix refactorised),
+then the ADMM iterations, for a comparison in phases of ``alternative_phase_iterations``
+(OSQP goes on from its own iterate, so the iterates are those of one solve); the guided MPC
+runs a comparison's phases in successive control steps, so that a comparison adds a small,
+bounded part of a QP to a step.
 
 OSQP is set up on the first solve; later solves call ``update(q, l, u, Px, Ax)``: the cost
 Hessian's values may change from solve to solve (a contouring cost's blocks follow the route),
@@ -67,6 +70,9 @@ _STATUS = {
     "dual infeasible inaccurate": "failed",
 }
 
+
+#: OSQP's answers at its iteration limit (the second when its looser test holds there)
+_PHASE_STOPS = ("maximum iterations reached", "solved inaccurate")
 
 #: OSQP's own default time limit [s] (none in practice)
 NO_TIME_LIMIT = 1e10
@@ -142,6 +148,9 @@ class OsqpBackend(Backend):
         self.retry = True
         #: the most ADMM iterations a solve stopped by ``iteration_cap`` may go on to
         self.rescue_cap = int(s.osqp_max_iter)
+        #: ADMM iterations per phase of a phased solve without a retry (a comparison: the
+        #: closed-loop MPC sets ``alternative_phase_iterations``); 0: all in one phase
+        self.phase_iterations = 0
         #: whether the next solve has the wall-time budget ``time_limit`` (the closed-loop MPC
         #: lifts it for the solves before the first step and of new candidates, which the
         #: iteration cap bounds: a wall-time stop would make the run depend on the machine)
@@ -297,6 +306,40 @@ class OsqpBackend(Backend):
             solver.update_settings(time_limit=limit, max_iter=self.iteration_cap)
             iters += more
             self.rescues += 1
+        return self._outcome(raw, iters, prim, x, y)
+
+    def _iterate_phases(self, qp: QpData, x0: FloatArray
+                        ) -> Generator[None, None, tuple[str, FloatArray | None, int, float, str]]:
+        """:meth:`_iterate` in phases of :attr:`phase_iterations` ADMM iterations (a generator
+        that pauses between them): OSQP goes on from its own iterate, so the iterates are those
+        of one solve (one phase when ``phase_iterations`` is 0 or the solve has a retry)."""
+        chunk, cap = self.phase_iterations, self.iteration_cap
+        if self.retry or chunk <= 0 or chunk >= cap:
+            return self._iterate(qp, x0)
+        solver = self._solver
+        assert solver is not None
+        limit = self.time_limit if self.timed else NO_TIME_LIMIT
+        solver.update_settings(max_iter=chunk, time_limit=limit)
+        solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(qp.A.shape[0]))
+        try:
+            raw, iters, prim, x, y = self._run()
+            allowed = chunk
+            # stopped by the phase's iterations ('solved inaccurate' too: OSQP's answer at its
+            # iteration limit when the looser test holds), not by convergence: go on
+            while raw in _PHASE_STOPS and iters == allowed < cap:
+                yield
+                allowed = min(allowed + chunk, cap)
+                solver.update_settings(max_iter=allowed - iters)
+                raw, more, prim, x, y = self._run()
+                iters += more
+        finally:  # also when the comparison is dropped between phases
+            solver.update_settings(max_iter=cap)
+        return self._outcome(raw, iters, prim, x, y)
+
+    def _outcome(self, raw: str, iters: int, prim: float, x: FloatArray | None,
+                 y: FloatArray | None) -> tuple[str, FloatArray | None, int, float, str]:
+        """(status, solution or None, iterations, primal residual, detail) of OSQP's answer
+        (status ``raw``), keeping its duals for the next solve's warm start when it is used."""
         status = _STATUS.get(raw)
         if status is None:  # maximum iterations / time limit / non-convex
             self.budget_stops += raw in ("maximum iterations reached", "run time limit reached")
@@ -332,8 +375,9 @@ class OsqpBackend(Backend):
         rows: ClearanceRows,
         timing: dict[str, float],
     ) -> Generator[None, None, Subsolution]:
-        """Two phases: the QP set up in OSQP (linearisation, update, factorisation), then its
-        iterations."""
+        """Phases: the QP assembled (the linearisation); set up in OSQP (update,
+        factorisation); its ADMM iterations, :attr:`phase_iterations` at a time when that is
+        set (a comparison), else all at once."""
         pr = self.problem
         t = time.perf_counter()
         # ADMM stops with residuals up to eps_abs: back the clearance rows off by as much
@@ -343,14 +387,27 @@ class OsqpBackend(Backend):
         bad = qp.out_of_range()
         if bad is not None:  # OSQP would fail to factorise it (and print to stdout)
             return Subsolution("failed", None, 0, math.inf, bad)
+        yield
         t = time.perf_counter()
         try:
             self._load(qp)
             timing["solve"] += time.perf_counter() - t
             yield
             t = time.perf_counter()
-            status, w, iters, prim, detail = self._iterate(
-                qp, qp.w_bar if qp.w_bar is not None else pr.layout.join(zbar, ubar))
+            x0 = qp.w_bar if qp.w_bar is not None else pr.layout.join(zbar, ubar)
+            phases = self._iterate_phases(qp, x0)
+            try:
+                while True:  # timed phase by phase: not the control steps between them
+                    try:
+                        next(phases)
+                    except StopIteration as done:
+                        status, w, iters, prim, detail = done.value
+                        break
+                    timing["solve"] += time.perf_counter() - t
+                    yield
+                    t = time.perf_counter()
+            finally:  # a comparison dropped between phases restores the iteration cap now
+                phases.close()
         except Exception as e:  # OSQP raises ValueError on non-finite data
             timing["solve"] += time.perf_counter() - t
             self.reset()
