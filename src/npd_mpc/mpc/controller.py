@@ -108,9 +108,10 @@ class MpcController(Controller):
     routes in distinct homotopy classes and, when the analytic feasibility test says internal
     reconfiguration suffices, the "stay on the line" candidate with its posture targets; one
     local MPC per candidate is solved: the active one in full every solve, one other in turn for
-    comparison, spread over three control steps (its reference, rollout and clearance rows; its
-    QP set up; its iterations: :meth:`_compare`), so that a step carries one whole QP and at
-    most a third of another. The best usable one is applied
+    comparison, spread over control steps (its reference, rollout and clearance rows; its
+    linearisation; its QP set up; its iterations, ``alternative_phase_iterations`` a step:
+    :meth:`_compare`), so that a step carries one whole QP and a small part of another. The
+    best usable one is applied
     (:class:`~npd_mpc.mpc.candidates.Chooser`); a switch won by a comparison, which started from
     an earlier state, applies the active plan once more and the new route's own plan from the
     next solve. When the active candidate fails, every other one is solved at once. Without

@@ -145,8 +145,9 @@ class MpcSettings(ValidatedModel):
         ge=1,
         le=10,
         description="Candidates solved per MPC step: the active one in full and up to this "
-        "many less one others in turn for comparison, each spread over three steps (reference "
-        "and clearance rows; QP set up; iterations); all of them at once when none is usable.",
+        "many less one others in turn for comparison, each spread over steps (reference "
+        "and clearance rows; linearisation; QP set up; iterations, alternative_phase_iterations "
+        "a step); all of them at once when none is usable.",
     )
     alternative_max_iter: int = Field(
         default=25,
