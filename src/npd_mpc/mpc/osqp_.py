@@ -273,12 +273,7 @@ class OsqpBackend(Backend):
         solver = self._solver
         assert solver is not None
         n_rows = qp.A.shape[0]
-        limit = self.time_limit if self.timed else NO_TIME_LIMIT
-        if int(solver.settings.max_iter) != self.iteration_cap:
-            solver.update_settings(max_iter=self.iteration_cap)
-        if float(solver.settings.time_limit) != limit:
-            solver.update_settings(time_limit=limit)
-        solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(n_rows))
+        limit = self._start(qp, x0, self.iteration_cap)
         raw, iters, prim, x, y = self._run()
         left = limit - (time.perf_counter() - t_start)
         spare = self.iteration_cap - iters
@@ -308,6 +303,19 @@ class OsqpBackend(Backend):
             self.rescues += 1
         return self._outcome(raw, iters, prim, x, y)
 
+    def _start(self, qp: QpData, x0: FloatArray, max_iter: int) -> float:
+        """Set the next OSQP run's iteration limit and wall-time limit (none when the solve is
+        untimed) and warm-start it from ``x0`` and the stored duals; returns the time limit."""
+        solver = self._solver
+        assert solver is not None
+        limit = self.time_limit if self.timed else NO_TIME_LIMIT
+        if int(solver.settings.max_iter) != max_iter:
+            solver.update_settings(max_iter=max_iter)
+        if float(solver.settings.time_limit) != limit:
+            solver.update_settings(time_limit=limit)
+        solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(qp.A.shape[0]))
+        return limit
+
     def _iterate_phases(self, qp: QpData, x0: FloatArray
                         ) -> Generator[None, None, tuple[str, FloatArray | None, int, float, str]]:
         """:meth:`_iterate` in phases of :attr:`phase_iterations` ADMM iterations (a generator
@@ -318,9 +326,7 @@ class OsqpBackend(Backend):
             return self._iterate(qp, x0)
         solver = self._solver
         assert solver is not None
-        limit = self.time_limit if self.timed else NO_TIME_LIMIT
-        solver.update_settings(max_iter=chunk, time_limit=limit)
-        solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(qp.A.shape[0]))
+        self._start(qp, x0, chunk)
         try:
             raw, iters, prim, x, y = self._run()
             allowed = chunk
