@@ -85,7 +85,7 @@ def _rho(backend: Any) -> float:
 def record(sc: Scenario) -> tuple[list[Recorded], dict[str, Any], Any]:
     """The active candidate's closed-loop QPs of an mpc-osqp run of ``sc``, run as a batch runs
     it (:func:`npd_mpc.run.run_scenario`, no compilation): (records, the backend's OSQP options,
-    the problem's layout, None when no QP was solved)."""
+    the problem's layout or None when no QP was solved)."""
     recs: list[Recorded] = []
     options: dict[str, Any] = {}
     layout: list[Any] = []
@@ -148,7 +148,7 @@ def analyse(sc: Scenario, hard: int) -> dict[str, Any]:
     its = np.array([r.iters for r in recs], dtype=int)
     row: dict[str, Any] = {"name": sc.name, "qps": len(recs),
                            "median": float(np.median(its)) if its.size else float("nan"),
-                           "hard": 0, "loop": [], **{s: [] for s in STARTS}}
+                           "hard": 0, "unsolved": 0, "loop": [], **{s: [] for s in STARTS}}
     if lay is None:
         return row
     last = lay.u(lay.horizon - 1)
@@ -156,7 +156,8 @@ def analyse(sc: Scenario, hard: int) -> dict[str, Any]:
         if r.iters <= hard:
             continue
         sol = exact(r.qp)
-        if sol is None:  # pragma: no cover - OSQP at 1e-9 solves these QPs
+        if sol is None:  # no exact answer to start from: counted apart
+            row["unsolved"] += 1
             continue
         row["hard"] += 1
         row["loop"].append(r.iters)
@@ -209,7 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     lines = [head, "|" + "---|" * (4 + len(STARTS))]
     for sc in scenarios:
         row = analyse(sc, args.hard)
-        lines.append(f"| {row['name']} | {row['qps']} ({row['median']:.0f}) | {row['hard']} | "
+        hard_txt = f"{row['hard']}" + (f" (+{row['unsolved']} unsolved)" if row["unsolved"] else "")
+        lines.append(f"| {row['name']} | {row['qps']} ({row['median']:.0f}) | {hard_txt} | "
                      f"{_cell(row['loop'], args.hard)} | "
                      + " | ".join(_cell(row[s], args.hard) for s in STARTS) + " |")
         print(lines[-1], flush=True)
