@@ -88,7 +88,9 @@ class MpcSettings(ValidatedModel):
         default=0.0,
         ge=0.0,
         description="Proximal weight on |w - w_bar|^2 in each SQP subproblem (QP backend only): "
-        "damps the step and conditions the QP for OSQP; it vanishes at convergence.",
+        "damps the step and conditions the QP for OSQP; it vanishes at convergence. On "
+        "bench-standard 0.01-10 did not shorten the plain MPC's step tail (p95 / median "
+        "2.3-3.0 against 2.4 with 0), so it is off.",
     )
 
     # --- guidance (routes, candidates) -------------------------------------------------------
@@ -317,7 +319,11 @@ class MpcSettings(ValidatedModel):
         "step-tail targets: off.",
     )
     osqp_rho_interval: int = Field(
-        default=50, ge=1, description="OSQP adaptive_rho_interval (fixed: deterministic runs)."
+        default=50, ge=1,
+        description="OSQP adaptive_rho_interval (fixed: deterministic runs). 15 and 25 kept more "
+        "of 320 generated runs (seeds 7, 13, 29, 31) within the step-tail targets (315 and 313 "
+        "against 308) but each touched an obstacle once (clutter-s31-0011, -0.005 m, after its "
+        "QPs hit the time limit): 50.",
     )
     osqp_alpha: float = Field(
         default=1.6, gt=0.0, lt=2.0,
