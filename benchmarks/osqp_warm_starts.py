@@ -33,32 +33,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import re
 import sys
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 import osqp
 from _report import command, machine, publish
+from _scenarios import add_arguments, scenarios
 
-from npd_mpc import families, jit
+from npd_mpc import jit
 from npd_mpc.errors import NpdMpcError
 from npd_mpc.mpc import osqp_
 from npd_mpc.run import run_scenario
-from npd_mpc.scenario import Scenario, load_scenario
+from npd_mpc.scenario import Scenario
 
-ROOT = Path(__file__).resolve().parents[1]
 STARTS = ("replayed", "x*", "y*", "x*, y*", "last input*", "rho x10", "rho /10")
-
-
-def from_id(sid: str) -> Scenario:
-    """The generated scenario of a batch ID such as ``corridor-s0-0011``."""
-    m = re.fullmatch(r"(?P<family>.+)-s(?P<seed>\d+)-(?P<index>\d+)", sid.strip())
-    if m is None:
-        raise SystemExit(f"--id {sid!r}: write FAMILY-sSEED-INDEX, e.g. corridor-s0-0011")
-    return families.generate(m["family"], int(m["seed"]), int(m["index"])).scenario()
 
 
 @dataclass
@@ -177,38 +167,20 @@ def _cell(values: list[int], hard: int) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenario", action="append", default=[],
-                    help="scenario file (repeatable; default: scenarios/bench-standard.toml "
-                    "when no --id is given either)")
-    ap.add_argument("--id", action="append", default=[], metavar="FAMILY-sS-NNNN",
-                    help="a generated scenario by its batch ID, e.g. corridor-s0-0011 "
-                    "(repeatable)")
-    ap.add_argument("--set", dest="settings", action="append", default=[], metavar="NAME=VALUE",
-                    help="a strategy setting for every scenario, e.g. --set guided=false")
+    add_arguments(ap)
     ap.add_argument("--hard", type=int, default=40,
                     help="a QP is hard above this many ADMM iterations (default 40)")
     ap.add_argument("--out", help="write the Markdown report here too")
     args = ap.parse_args(argv)
-    paths = args.scenario or ([] if args.id else [str(ROOT / "scenarios" / "bench-standard.toml")])
     try:
-        over = dict(item.split("=", 1) for item in args.settings)
-    except ValueError:
-        print("--set: write NAME=VALUE, e.g. --set guided=false", file=sys.stderr)
-        return 2
-    scenarios: list[Scenario] = []
-    try:
-        for p in paths:
-            scenarios.append(load_scenario(p))
-        for sid in args.id:
-            scenarios.append(from_id(sid))
-        scenarios = [s.with_strategy("mpc-osqp").with_settings(over) for s in scenarios]
+        chosen = scenarios(args)
     except NpdMpcError as e:
         print(e, file=sys.stderr)
         return 2
     head = ("| scenario | closed-loop QPs (median iterations) | hard QPs | in the loop | "
             + " | ".join(STARTS) + " |")
     lines = [head, "|" + "---|" * (4 + len(STARTS))]
-    for sc in scenarios:
+    for sc in chosen:
         row = analyse(sc, args.hard)
         hard_txt = f"{row['hard']}" + (f" (+{row['unsolved']} unsolved)" if row["unsolved"] else "")
         lines.append(f"| {row['name']} | {row['qps']} ({row['median']:.0f}) | {hard_txt} | "
