@@ -301,3 +301,41 @@ def test_when_the_active_candidate_fails_only_fresh_plans_are_applied(monkeypatc
     assert state["failed"] >= 2 and len(plans) >= 10
     for t, solved_at in plans:
         assert math.isclose(solved_at, t, abs_tol=1e-9), (t, solved_at)
+
+
+def test_when_the_active_route_is_withdrawn_one_candidate_gets_the_full_budget(monkeypatch) -> None:
+    """A tall cylinder on the line (two detours and the free candidate). At call 3 the active
+    route is withdrawn, as a re-plan does when the guidance no longer offers it: that step first
+    solves the best-ranked usable candidate (a detour before the free one) with the active
+    candidate's budget (step_max_iter and the retry), and the others, if at all, with a
+    comparison's (alternative_max_iter, no retry). Before, every remaining candidate was solved
+    with a comparison's budget, none with the active one's, and in clutter they could all fail
+    at the comparison cap for many steps in a row (safe stops)."""
+    state: dict[str, Any] = {"n": 0, "withdrawn": None, "budgets": []}
+    schedule, solve = MpcController._schedule, MpcController._solve
+
+    def withdrawing(self):
+        if state["n"] == 3 and self.active is not None and len(self.candidates) >= 3:
+            state["withdrawn"] = self.active
+            self.candidates = [c for c in self.candidates if c is not self.active]
+        return schedule(self)
+
+    def recording(self, c, z, t, target):
+        solve(self, c, z, t, target)
+        if state["n"] == 3 and not self._warming:
+            state["budgets"].append((c, c.backend.iteration_cap, c.backend.retry))
+
+    monkeypatch.setattr(MpcController, "_schedule", withdrawing)
+    monkeypatch.setattr(MpcController, "_solve", recording)
+    sc = _scenario(tall=True)
+    ctrl = build_mpc_controller(sc, "osqp")
+    spy = _Spy(monkeypatch, ctrl, before=lambda k: state.update(n=k))
+    _run(sc, spy, 0.6)
+    st = ctrl.settings
+    assert state["withdrawn"] is not None
+    (first, cap, retry), *rest = state["budgets"]
+    assert first is not state["withdrawn"] and first.kind != "free"
+    assert (cap, retry) == (st.step_max_iter, True)
+    assert all((c, b) == (st.alternative_max_iter, False) for _, c, b in rest)
+    # it found a usable plan, so the step solved no other candidate
+    assert first.usable and not rest and ctrl.active is not state["withdrawn"]

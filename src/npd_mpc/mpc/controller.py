@@ -180,6 +180,8 @@ class MpcController(Controller):
         self._evading: FloatArray | None = None
         self.candidates: list[Candidate] = []
         self.active: Candidate | None = None
+        #: the candidate solved with the active one's budget this step (:meth:`_budget_owner`)
+        self._owner: Candidate | None = None
         self._turn = 0
         self._last_replan = -math.inf
         self.route_log = RouteLog()
@@ -380,7 +382,8 @@ class MpcController(Controller):
         pr, s = self.problem, self.settings
         assert pr is not None
         if hasattr(c.backend, "iteration_cap"):
-            compare_only = self.active is not None and c is not self.active
+            owner = self.active if self._warming else self._owner
+            compare_only = owner is not None and c is not owner
             c.backend.iteration_cap = (s.alternative_max_iter if compare_only else
                                        s.osqp_max_iter if self._warming else s.step_max_iter)
             c.backend.retry = not compare_only  # type: ignore[attr-defined]
@@ -420,6 +423,18 @@ class MpcController(Controller):
         if ok:
             c.plan_u, c.plan_z, c.plan_t = res.u, res.z, t
         c.score = self._score(c, res, ref) if c.usable else math.inf
+
+    def _budget_owner(self) -> Candidate | None:
+        """The candidate a control step solves with the active one's budget (``step_max_iter``,
+        a retry; the others get a comparison's): the active one; when a re-plan withdrew its
+        route, the candidate the chooser ranks first among the usable ones by their last solves
+        (else the guidance's first route), so that one candidate, not none, gets the full
+        budget; None before the first plan (all do). Chosen once per step, before its solves."""
+        act = self.active
+        if act is None or act in self.candidates or not self.candidates:
+            return act
+        usable = [c for c in self.candidates if c.usable and c.result is not None]
+        return min(usable, key=Chooser.rank) if usable else self.candidates[0]
 
     def _compare(self, due: list[Candidate], solved: list[Candidate], z: FloatArray, t: float,
                  target: FloatArray | None) -> list[Candidate]:
@@ -472,7 +487,9 @@ class MpcController(Controller):
 
     def _schedule(self) -> tuple[list[Candidate], list[Candidate]]:
         """(the candidates to solve in full now, the comparisons to start). In full: all when
-        none is active (or the active one was not usable last time), else the active one.
+        none is active (or the active one was not usable last time); when a re-plan withdrew
+        the active one's route, the candidate that takes over its budget
+        (:meth:`_budget_owner`); else the active one.
         Comparisons: up to ``candidates_per_step - 1`` others that are due, unless the active
         one is the usable line candidate or a comparison is still in flight
         (:meth:`_compare`). An alternative whose last comparison would not have made it a
@@ -481,7 +498,13 @@ class MpcController(Controller):
         compared again as soon as possible (the switch needs ``switch_confirm`` wins in a
         row)."""
         act = self.active
-        if act is None or act not in self.candidates or not act.usable:
+        if act is not None and act not in self.candidates and self.candidates:
+            # its route withdrawn by a re-plan: the candidate that takes over its budget alone
+            # (the others are solved afresh in the same step only if that one fails)
+            owner = self._budget_owner()
+            assert owner is not None
+            return [owner], []
+        if act is None or not act.usable:
             return list(self.candidates), []
         if act.kind == "line" or self.settings.candidates_per_step < 2:
             return [act], []
@@ -561,6 +584,7 @@ class MpcController(Controller):
             if np.hypot(*d) > 0.5:  # far enough for a stable travel direction [m]
                 self._heading = float(np.arctan2(d[1], d[0]))
         full, due = self._schedule()
+        self._owner = self._budget_owner()
         for c in full:
             self._solve(c, z, t, target)
         finished = self._compare(due, full, z, t, target)
