@@ -180,7 +180,8 @@ class MpcController(Controller):
         self._evading: FloatArray | None = None
         self.candidates: list[Candidate] = []
         self.active: Candidate | None = None
-        #: the candidate solved with the active one's budget this step (:meth:`_budget_owner`)
+        #: the candidate solved with the active one's budget this step (:meth:`_budget_owner`,
+        #: set by :meth:`_schedule`)
         self._owner: Candidate | None = None
         self._turn = 0
         self._last_replan = -math.inf
@@ -498,13 +499,13 @@ class MpcController(Controller):
         compared again as soon as possible (the switch needs ``switch_confirm`` wins in a
         row)."""
         act = self.active
-        if act is not None and act not in self.candidates and self.candidates:
+        self._owner = owner = self._budget_owner()  # once per step, before its solves
+        if owner is not act:
             # its route withdrawn by a re-plan: the candidate that takes over its budget alone
             # (the others are solved afresh in the same step only if that one fails)
-            owner = self._budget_owner()
             assert owner is not None
             return [owner], []
-        if act is None or not act.usable:
+        if act is None or act not in self.candidates or not act.usable:
             return list(self.candidates), []
         if act.kind == "line" or self.settings.candidates_per_step < 2:
             return [act], []
@@ -584,7 +585,6 @@ class MpcController(Controller):
             if np.hypot(*d) > 0.5:  # far enough for a stable travel direction [m]
                 self._heading = float(np.arctan2(d[1], d[0]))
         full, due = self._schedule()
-        self._owner = self._budget_owner()
         for c in full:
             self._solve(c, z, t, target)
         finished = self._compare(due, full, z, t, target)
