@@ -21,11 +21,17 @@ stopped at ``step_max_iter`` was retried from cold duals there), and from other 
   duals ``y*``, and both (the exact solution: OSQP at 1e-9 with polishing);
 - the loop's guess with only the last stage's input taken from ``x*`` (the input the shifted plan
   appends by repeating the old last one);
-- the loop's warm start with rho 10x and 1/10x the loop's.
+- the loop's warm start with rho 10x and 1/10x the loop's;
+- a cold start ("cold": zero primal guess and duals, the settings' initial rho ``osqp_rho``):
+  where it takes about as many iterations as the loop's warm start, the QP is hard for ADMM
+  itself, not for want of a better warm start.
 
 The mean iterations over the hard QPs, and in brackets how many of them each start makes easy
 (``--hard`` iterations or fewer), tell where the iterations go: a start that makes most of them
-easy names what the warm start lacks. An open-loop analysis: a change it suggests still needs a
+easy names what the warm start lacks. The last column is what stopping a hard QP early would
+apply: the largest error of the first input (the one the controller applies, in its own units,
+m/s and rad/s) after ``--hard`` iterations from the loop's warm start, against ``x*``, median and
+largest over the hard QPs. An open-loop analysis: a change it suggests still needs a
 closed-loop batch on scenarios the reference batch does not hold.
 """
 
@@ -48,7 +54,7 @@ from npd_mpc.mpc import osqp_
 from npd_mpc.run import run_scenario
 from npd_mpc.scenario import Scenario
 
-STARTS = ("replayed", "x*", "y*", "x*, y*", "last input*", "rho x10", "rho /10")
+STARTS = ("replayed", "x*", "y*", "x*, y*", "last input*", "rho x10", "rho /10", "cold")
 
 
 @dataclass
@@ -60,6 +66,8 @@ class Recorded:
     y0: np.ndarray
     iters: int
     rho: float
+    #: the settings' initial rho (``osqp_rho``), a cold start's
+    rho_init: float
 
 
 def _rho(backend: Any) -> float:
@@ -92,7 +100,8 @@ def record(sc: Scenario) -> tuple[list[Recorded], dict[str, Any], Any]:
                            time_limit=1e10, max_iter=self.rescue_cap)
             kept = dataclasses.replace(qp, P=qp.P.copy(), A=qp.A.copy(), q=qp.q.copy(),
                                        l=qp.l.copy(), u=qp.u.copy())
-            recs.append(Recorded(kept, np.array(x0, copy=True), y0, int(out[2]), rho))
+            recs.append(Recorded(kept, np.array(x0, copy=True), y0, int(out[2]), rho,
+                                 float(self.problem.settings.osqp_rho)))
             layout[:] = [self.problem.layout]
         return out
 
@@ -129,7 +138,8 @@ def starts(r: Recorded, x: np.ndarray, y: np.ndarray, last: slice
     x_last[last] = x[last]
     return {"replayed": (r.x0, r.y0, r.rho), "x*": (x, r.y0, r.rho), "y*": (r.x0, y, r.rho),
             "x*, y*": (x, y, r.rho), "last input*": (x_last, r.y0, r.rho),
-            "rho x10": (r.x0, r.y0, 10 * r.rho), "rho /10": (r.x0, r.y0, r.rho / 10)}
+            "rho x10": (r.x0, r.y0, 10 * r.rho), "rho /10": (r.x0, r.y0, r.rho / 10),
+            "cold": (np.zeros_like(r.x0), np.zeros_like(r.y0), r.rho_init)}
 
 
 def analyse(sc: Scenario, hard: int) -> dict[str, Any]:
@@ -138,10 +148,11 @@ def analyse(sc: Scenario, hard: int) -> dict[str, Any]:
     its = np.array([r.iters for r in recs], dtype=int)
     row: dict[str, Any] = {"name": sc.name, "qps": len(recs),
                            "median": float(np.median(its)) if its.size else float("nan"),
-                           "hard": 0, "unsolved": 0, "loop": [], **{s: [] for s in STARTS}}
+                           "hard": 0, "unsolved": 0, "loop": [], "first_input": [],
+                           **{s: [] for s in STARTS}}
     if lay is None:
         return row
-    last = lay.u(lay.horizon - 1)
+    last, first = lay.u(lay.horizon - 1), lay.u(0)
     for r in recs:
         if r.iters <= hard:
             continue
@@ -155,6 +166,10 @@ def analyse(sc: Scenario, hard: int) -> dict[str, Any]:
             m = _solver(r.qp, options, rho)
             m.warm_start(x=x0, y=y0)
             row[name].append(int(m.solve(raise_error=False).info.iter))
+        m = _solver(r.qp, {**options, "max_iter": hard}, r.rho)
+        m.warm_start(x=r.x0, y=r.y0)
+        early = m.solve(raise_error=False).x
+        row["first_input"].append(float(np.abs(early[first] - sol[0][first]).max()))
     return row
 
 
@@ -163,6 +178,12 @@ def _cell(values: list[int], hard: int) -> str:
         return "-"
     v = np.array(values)
     return f"{v.mean():.0f} ({int((v <= hard).sum())})"
+
+
+def _error_cell(values: list[float]) -> str:
+    if not values:
+        return "-"
+    return f"{np.median(values):.3f} / {np.max(values):.3f}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,14 +199,15 @@ def main(argv: list[str] | None = None) -> int:
         print(e, file=sys.stderr)
         return 2
     head = ("| scenario | closed-loop QPs (median iterations) | hard QPs | in the loop | "
-            + " | ".join(STARTS) + " |")
-    lines = [head, "|" + "---|" * (4 + len(STARTS))]
+            + " | ".join(STARTS) + f" | first input after {args.hard}: error, median / max |")
+    lines = [head, "|" + "---|" * (5 + len(STARTS))]
     for sc in chosen:
         row = analyse(sc, args.hard)
         hard_txt = f"{row['hard']}" + (f" (+{row['unsolved']} unsolved)" if row["unsolved"] else "")
         lines.append(f"| {row['name']} | {row['qps']} ({row['median']:.0f}) | {hard_txt} | "
                      f"{_cell(row['loop'], args.hard)} | "
-                     + " | ".join(_cell(row[s], args.hard) for s in STARTS) + " |")
+                     + " | ".join(_cell(row[s], args.hard) for s in STARTS)
+                     + f" | {_error_cell(row['first_input'])} |")
         print(lines[-1], flush=True)
     text = [f"# Where the hard closed-loop QPs' ADMM iterations go (more than {args.hard})", "",
             f"Machine: {machine()}, OSQP {osqp.__version__}", "",
@@ -196,8 +218,11 @@ def main(argv: list[str] | None = None) -> int:
             "start and rho in a fresh workspace, in one solve (the loop's count is lower where "
             "a solve stopped at step_max_iter was retried from cold duals); x*, y*: the "
             "exact primal solution / duals; 'last input*': the loop's guess with the last "
-            "stage's input from x*; rho x10, /10: the loop's warm start with another rho. See "
-            "the script's docstring.", "", *lines]
+            "stage's input from x*; rho x10, /10: the loop's warm start with another rho; cold: "
+            "zero primal guess and duals, the initial rho. 'first input after "
+            f"{args.hard}': the largest error of the applied input (m/s, rad/s) after "
+            f"{args.hard} iterations from the loop's warm start, against x*. See the "
+            "script's docstring.", "", *lines]
     publish(text, args.out)
     return 0
 
