@@ -8,7 +8,9 @@ Usage (from the repository root)::
 
 Each scenario (a file, or a batch ID ``family-sS-NNNN``; ``--set NAME=VALUE`` overrides a
 setting) runs ``--repeat`` times in closed loop with mpc-osqp, the way ``npd-mpc batch`` runs it
-(:func:`npd_mpc.run.run_scenario`, no compilation). The tail targets of a step's CPU time are
+(:func:`npd_mpc.run.run_scenario`, no compilation), in rounds: every scenario once, then every
+scenario again, so that a slow spell of the machine does not fall on all of one scenario's
+repeats. The tail targets of a step's CPU time are
 p95 <= 2 x median and max <= 5 x median (issue 11).
 
 The runs are deterministic: every repeat solves the same QPs with the same ADMM iterations (the
@@ -21,7 +23,8 @@ cost with most of that taken out. Reported per scenario:
 - the steps above 2 x median of the minima, as a share of the steps (more than 5 % puts the p95
   above 2 x median), with their median ADMM iterations against the median step's: a share above
   5 % is a stretch of hard QPs, not a few outliers, and only cheaper (or capped) QPs there
-  lower it;
+  lower it; and which steps they are (the run's MPC steps from 0, in runs of consecutive
+  steps): a stretch from step 0 is the start, where the team gathers speed;
 - the machine's noise floor: the run's hardest active QP solved again and again from its warm
   start in one OSQP workspace for ``--floor`` seconds, p95 / median of identical work.
 """
@@ -102,17 +105,23 @@ def ratios(t: np.ndarray) -> tuple[float, float, float]:
     return med, float(np.percentile(t, 95)) / med, float(t.max()) / med
 
 
-def analyse(sc: Scenario, repeat: int, floor_s: float) -> dict[str, Any]:
-    """One scenario's row: ``repeat`` closed-loop runs, their per-step minima and the floor."""
-    times, iters = [], []
-    hardest = None
-    for _ in range(repeat):
-        with watched() as seen, jit.suspended():
-            run_module.run_scenario(sc, out_dir=None, figures=False)
-        steps = [r for r in seen["controller"].results if "solve_cpu_ms" in r]
-        times.append(np.array([r["solve_cpu_ms"] for r in steps]))
-        iters.append(np.array([r["iterations"] for r in steps], dtype=int))
-        hardest = hardest or seen.get("qp")
+def run_once(sc: Scenario) -> tuple[np.ndarray, np.ndarray, tuple[Any, ...] | None]:
+    """One closed-loop run of ``sc``: its steps' CPU times [ms], their ADMM iterations, and
+    its hardest active QP (None when it solved none)."""
+    with watched() as seen, jit.suspended():
+        run_module.run_scenario(sc, out_dir=None, figures=False)
+    steps = [r for r in seen["controller"].results if "solve_cpu_ms" in r]
+    return (np.array([r["solve_cpu_ms"] for r in steps]),
+            np.array([r["iterations"] for r in steps], dtype=int), seen.get("qp"))
+
+
+def analyse(sc: Scenario, runs: list[tuple[np.ndarray, np.ndarray, tuple[Any, ...] | None]],
+            floor_s: float) -> dict[str, Any]:
+    """One scenario's row from its repeated ``runs`` (:func:`run_once`): their per-step minima
+    and the noise floor."""
+    times = [t for t, _, _ in runs]
+    iters = [i for _, i, _ in runs]
+    hardest = next((q for _, _, q in runs if q is not None), None)
     n = min(len(t) for t in times)
     deterministic = all(len(i) == len(iters[0]) and (i == iters[0]).all() for i in iters)
     t_min = np.min([t[:n] for t in times], axis=0)
@@ -125,8 +134,18 @@ def analyse(sc: Scenario, repeat: int, floor_s: float) -> dict[str, Any]:
         "median": med, "p95": p95, "max": mx, "slow_share": float(slow.mean()),
         "slow_its": float(np.median(its[slow])) if slow.any() else float("nan"),
         "median_its": float(np.median(its)),
+        "slow_steps": stretches(np.flatnonzero(slow)),
         "floor": noise_floor(hardest, floor_s) if hardest is not None else float("nan"),
     }
+
+
+def stretches(steps: np.ndarray) -> str:
+    """Step indices as runs of consecutive steps, e.g. ``0-14, 39-45, 62``."""
+    if steps.size == 0:
+        return ""
+    cuts = np.flatnonzero(np.diff(steps) > 1) + 1
+    return ", ".join(f"{g[0]}" if g.size == 1 else f"{g[0]}-{g[-1]}"
+                     for g in np.split(steps, cuts))
 
 
 def within(p95: float, mx: float) -> bool:
@@ -153,16 +172,22 @@ def main(argv: list[str] | None = None) -> int:
     lines = ["| scenario | N | steps | same iterations in every repeat | each repeat: p95 / "
              "median, max / median | per-step minima: median [ms], p95 / median, max / median "
              "| within both targets: repeats / minima | steps above 2 x median (iterations: "
-             "theirs / median step's) | noise floor: p95 / median of one QP |",
+             "theirs / median step's; which) | noise floor: p95 / median of one QP |",
              "|" + "---|" * 9]
+    # the repeats in rounds over the scenarios, so that a slow spell of the machine (minutes on a
+    # shared host) falls on different scenarios' repeats rather than on all of one scenario's
+    runs: list[list[Any]] = [[] for _ in chosen]
+    for _ in range(args.repeat):
+        for sc, done in zip(chosen, runs):
+            done.append(run_once(sc))
     rows = []
-    for sc in chosen:
-        r = analyse(sc, args.repeat, args.floor)
+    for sc, done in zip(chosen, runs):
+        r = analyse(sc, done, args.floor)
         rows.append(r)
         each = "; ".join(f"{a:.2f}, {b:.2f}" for a, b in r["each"])
         n_ok = sum(within(a, b) for a, b in r["each"])
-        slow = (f"{100 * r['slow_share']:.1f} % ({r['slow_its']:.0f} / {r['median_its']:.0f})"
-                if r["slow_share"] else "none")
+        slow = (f"{100 * r['slow_share']:.1f} % ({r['slow_its']:.0f} / {r['median_its']:.0f}; "
+                f"steps {r['slow_steps']})" if r["slow_share"] else "none")
         lines.append(
             f"| {r['name']} | {r['robots']} | {r['steps']} | "
             f"{'yes' if r['deterministic'] else 'no'} | {each} | {r['median']:.2f}, "
@@ -172,12 +197,13 @@ def main(argv: list[str] | None = None) -> int:
     text = ["# Step-time tails: the algorithm's or the machine's (runs repeated, per-step minima)",
             "", f"Machine: {machine()}, OSQP {osqp.__version__}; load average at start "
             f"{load_average()}", "", f"Command: `{command('step_tails.py', argv)}`", "",
-            f"Each scenario ran {args.repeat} times with mpc-osqp as a batch runs it; step "
+            f"Each scenario ran {args.repeat} times (in rounds over the scenarios) with mpc-osqp "
+            "as a batch runs it; step "
             "times are the MPC step's CPU time. The per-step minimum over the repeats is the "
             "step's cost with most of the machine's noise taken out (the repeats solve the same "
             "QPs with the same iterations). Targets: p95 <= 2 x median, max <= 5 x median. "
             "'Steps above 2 x median': of the per-step minima; more than 5 % of them puts the "
-            "p95 above the target. Noise floor: the run's hardest QP solved again and again "
+            "p95 above the target; 'which' numbers the run's MPC steps from 0. Noise floor: the run's hardest QP solved again and again "
             "from its warm start. See the script's docstring.", "", *lines]
     publish(text, args.out)
     return 0
