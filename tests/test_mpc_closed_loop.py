@@ -312,3 +312,27 @@ def test_between_solves_the_input_of_the_stage_containing_t_is_held() -> None:
     assert [t for t, _ in plans] == pytest.approx([0.0, 0.3])
     # the plan's stages differ, so holding stage 0 throughout would have been caught
     assert not np.allclose(plans[0][1][0], plans[0][1][2], atol=1e-6)
+
+
+def test_the_arm_bound_rises_towards_mu_and_never_creeps_down() -> None:
+    """The lower bound on |X_i| the plans keep (mu = 0.3 m): for an arm inside the band, its
+    |X_i| less 1 mm, rising as the arm moves out, up to mu; never lowered by an arm found just
+    under it (the plans press arms against it, and a bound taken afresh from |X_i| each step let
+    them creep towards X = 0 by up to 1 mm a step); lowered to |X_i| less 1 mm only for an arm
+    found more than X_FLOOR_DIP (5 mm) under it. Exact arithmetic on the given |X|, so 1e-12."""
+    from npd_mpc.mpc.controller import X_FLOOR_DIP
+
+    ctrl = build_mpc_controller(load_scenario("bench-standard").with_settings({"mu": 0.3}), "osqp")
+    mu = ctrl.settings.mu
+    assert mu == pytest.approx(0.3) and X_FLOOR_DIP == pytest.approx(5e-3)
+    steps = [  # |X| of three arms, and the bound expected after it
+        ([0.20, 0.50, 0.2995], [0.199, mu, 0.2985]),  # inside the band; outside; just inside
+        ([0.25, 0.2995, 0.2990], [0.249, mu, 0.2985]),  # risen; a 0.5 mm dip under mu; moving in
+        ([0.245, 0.2990, 0.2970], [0.249, mu, 0.2985]),  # all moving in, < 5 mm: it holds
+        ([0.245, 0.2900, 0.3100], [0.249, 0.289, mu]),  # 10 mm under: follows; out: mu
+        ([0.40, 0.2995, 0.3000], [mu, 0.2985, mu]),  # out: mu; rising back towards mu
+    ]
+    ctrl._x_floor = None
+    for x_abs, expected in steps:
+        ctrl._update_x_floor(np.array(x_abs))
+        assert ctrl._x_floor == pytest.approx(expected, abs=1e-12), x_abs

@@ -189,6 +189,8 @@ class MpcController(Controller):
         self.guidance_ms: list[float] = []
         self.prediction: MpcPrediction | None = None
         self._x_sign: FloatArray | None = None
+        #: per robot, the lower bound on s_i X_i the plans keep (:meth:`_update_x_floor`)
+        self._x_floor: FloatArray | None = None
         self._pending: list[tuple[Candidate, Generator[None, None, None]]] = []
         self._deferred_why = ""  # why the active candidate was chosen, until its plan applies
         self._warming = False
@@ -239,6 +241,7 @@ class MpcController(Controller):
                     f"{name}_limits or start inside them"
                 )
         self._x_sign = np.where(x0 < 0.0, -1.0, 1.0)
+        self._update_x_floor(np.abs(x0))
         self.candidates = [self._new_candidate("free", "free")]
         self._now = t0
         if self.settings.guided and self.world is not None and len(self.world.obstacles):
@@ -347,8 +350,8 @@ class MpcController(Controller):
 
     def _reference(self, c: Candidate, z: FloatArray, target: FloatArray | None) -> Reference:
         pr, s = self.problem, self.settings
-        assert pr is not None and self._x_sign is not None
-        sign, lower = self._x_sign, np.minimum(s.mu, np.abs(pr.arm_x(z)) - 1e-3)
+        assert pr is not None and self._x_sign is not None and self._x_floor is not None
+        sign, lower = self._x_sign, self._x_floor
         if c.route is None:
             ref = pr.reference(z, self.velocity, self._u_prev, target, self._heading)
         else:
@@ -361,6 +364,22 @@ class MpcController(Controller):
             )
         ref.x_sign, ref.x_lower = sign, lower
         return ref
+
+    def _update_x_floor(self, x_abs: FloatArray) -> None:
+        """Set the lower bound on each arm's |X_i| the plans keep from its |X_i| now: mu; for an
+        arm closer than mu to X = 0 (a start inside the band), |X_i| less 1 mm (it may not get
+        closer, and need not reach mu at once), which only rises from step to step, up to mu. A
+        bound taken afresh from |X_i| at every step would let an arm the plans press against it
+        creep towards the singularity by up to 1 mm a step (17 mm in 1.5 s measured). An arm
+        found more than ``X_FLOOR_DIP`` below its bound (after fallback steps) is taken where it
+        is, so that the plans stay feasible."""
+        mu = self.settings.mu
+        fresh = np.where(x_abs >= mu, mu, x_abs - 1e-3)
+        floor = self._x_floor
+        if floor is None or floor.shape != fresh.shape:
+            self._x_floor = fresh
+            return
+        self._x_floor = np.where(x_abs < floor - X_FLOOR_DIP, fresh, np.maximum(floor, fresh))
 
     def _near(self, c: Candidate) -> bool:
         """Whether candidate ``c``'s route passes within ``switch_reach`` of the object centre
@@ -578,6 +597,7 @@ class MpcController(Controller):
             self._replan(t, q)  # timed separately (guidance_time_ms)
         t_call, t_cpu = time.perf_counter(), time.thread_time()
         z = self.model.z_from_q(q)
+        self._update_x_floor(np.abs(pr.arm_x(z)))
         self._pc = z[:2]
         target = self._target(z[:2])
         if target is not None:
@@ -777,6 +797,8 @@ class MpcPrediction:
 _SINGULAR_X = 1e-3  # [m] |X_i| below which the object modes are singular at the start
 #: Most solves an alternative that lost its comparisons clearly waits before the next one.
 MAX_BACKOFF = 16
+#: How far [m] an arm may be found below its |X_i| bound before the bound follows it down.
+X_FLOOR_DIP = 5e-3
 #: Largest distance [m] between two routes of consecutive plans that count as the same route.
 ROUTE_MATCH = 1.0
 #: Length [m] of the stretch of a route compared by the match.
