@@ -336,3 +336,21 @@ def test_the_arm_bound_rises_towards_mu_and_never_creeps_down() -> None:
     for x_abs, expected in steps:
         ctrl._update_x_floor(np.array(x_abs))
         assert ctrl._x_floor == pytest.approx(expected, abs=1e-12), x_abs
+
+
+def test_an_arm_the_plans_press_against_mu_stays_there_in_closed_loop() -> None:
+    """A generated run (small-hole, seed 7, #4: 4 robots, every arm starts outside the band,
+    |X_i| >= 0.55 m) whose plans drive an arm to mu = 0.3 m and hold it there: over the whole run
+    the plant's |X_i| stays within 1 mm of mu (measured 0.2998 m: the RTI linearisation's
+    error). With the bound taken afresh from |X_i| at each step the arm crept to 0.2918 m."""
+    from npd_mpc import families
+    from npd_mpc.scenario import Scenario
+
+    sc = Scenario.model_validate(families.generate("small-hole", 7, 4).data)
+    mu = sc.with_strategy("mpc-osqp").strategy.mu
+    out = run_scenario(sc, "mpc-osqp", figures=False)
+    x = np.abs(np.asarray(out.result.X))
+    assert out.metrics["success"], out.metrics["reason"]
+    assert x[0].min() > mu + 0.2  # a start outside the band: its bound is mu throughout
+    assert x.min() < mu + 1e-3  # the plans do press an arm against mu
+    assert x.min() >= mu - 1e-3
