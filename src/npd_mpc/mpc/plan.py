@@ -194,9 +194,7 @@ def _candidates(scenario: Any, settings: MpcSettings, team: Any, world: Any,
                         feasibility_params={"mu": settings.mu, "margin": settings.margin})
     routes = sorted(guidance.plan(q0, 0.0).routes, key=lambda r: (r.kind != "line", r.length))
     speed = float(np.hypot(*v))
-    x0 = problem.arm_x(z0)
-    sign = np.where(x0 < 0.0, -1.0, 1.0)
-    lower = np.minimum(settings.mu, np.abs(x0) - 1e-3)
+    sign, lower = problem.x_bounds(z0)
     out = []
     for r in routes:
         w_c = settings.w_line_contour if r.kind == "line" else settings.w_contour
