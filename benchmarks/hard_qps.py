@@ -14,7 +14,10 @@ unless a QP runs to the wall-time budget ``qp_budget``: they are the part of the
 algorithm owns. So every variant runs with ``qp_budget`` = ``--qp-budget`` (10 x the solve
 period, its largest) unless it sets its own: with the scenarios' own (1), two runs of seed 7's
 80 scenarios differed in one step of 14,228 (1 against 5 iterations), and two runs of
-``trust_region = 1.0`` on 80 others in 429 against 471 hard QPs and one arrival.
+``trust_region = 1.0`` on 80 others in 429 against 471 hard QPs and one arrival. With
+``qp_budget`` 10, two runs of the command in ``results/hard_qps.md``, the second while the test
+suite ran beside it, gave the same figures in every column but the timed verdicts (which moved
+by one or two runs in 80).
 
 Every scenario of ``--family`` (default: all four) x ``--count`` indices x ``--seed`` seeds,
 generated as ``npd-mpc batch`` generates it (:mod:`npd_mpc.families`), runs in closed loop with
