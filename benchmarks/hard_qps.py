@@ -58,6 +58,7 @@ from typing import Any
 import numpy as np
 from _report import command, machine, publish
 from osqp_settings import parse_variant
+from step_tails import watched
 from tqdm import tqdm
 
 from npd_mpc import families, jit
@@ -83,21 +84,10 @@ class Job:
 
 def run_job(job: Job) -> dict[str, Any]:
     """The ADMM iterations of ``job``'s closed-loop steps, its arrival and clearances."""
-    seen: dict[str, Any] = {}
-    build = run_module.build_controller
-
-    def spy(*args: Any, **kwargs: Any) -> Any:
-        seen["controller"] = build(*args, **kwargs)
-        return seen["controller"]
-
     sc = families.generate(job.family, job.seed, job.index).scenario()
     sc = sc.with_strategy("mpc-osqp").with_settings(job.settings)
-    run_module.build_controller = spy  # type: ignore[assignment]
-    try:
-        with jit.suspended():
-            out = run_module.run_scenario(sc, out_dir=None, figures=False)
-    finally:
-        run_module.build_controller = build  # type: ignore[assignment]
+    with watched() as seen, jit.suspended():
+        out = run_module.run_scenario(sc, out_dir=None, figures=False)
     ctrl = seen.get("controller")
     steps = [r for r in getattr(ctrl, "results", []) if "solve_cpu_ms" in r]
     its = [int(r["iterations"]) for r in steps]
