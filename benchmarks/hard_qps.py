@@ -67,7 +67,8 @@ from npd_mpc.errors import NpdMpcError
 
 #: a step is hard above this many iterations whatever the run's median (3 x check_termination)
 HARD_FLOOR = 15
-#: the share of hard steps a run may have and keep its p95 step within target
+#: the share of hard steps above which a run's p95 step can no longer be held to 2 x its median by
+#: the iterations alone (a stricter test than the times': see the module docstring)
 HARD_SHARE = 0.05
 
 
