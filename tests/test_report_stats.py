@@ -183,6 +183,11 @@ def test_step_time_tails_count_the_runs_within_the_targets() -> None:
     assert w["max / median (worst run)"] == pytest.approx(5.5)
     assert w["p95 / median (median over runs)"] == pytest.approx(1.75)  # of 2, 2.1, 1.5, 1.1
     assert c["p95 <= 2 x median"].startswith("4/4 ") and c["both"].startswith("3/4 ")
+    assert "runs with a wall-time stop" not in t.columns  # not recorded: not reported
+    df = runs(wall, cpu)
+    df["time_stop_steps"] = [0, 3, 0, 1, math.nan]  # the analytic run records none
+    cut = step_time_tails(df)
+    assert cut is not None and list(cut["runs with a wall-time stop"].str[:4]) == ["2/4 "] * 2
     only_wall = step_time_tails(runs(wall, None))
     assert only_wall is not None and list(only_wall["clock"]) == ["wall"]
     assert step_time_tails(runs([], None).query("strategy == 'offset'")) is None

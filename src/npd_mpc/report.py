@@ -371,7 +371,9 @@ CLOCKS = {"wall": ("solve_ms_median", "solve_ms_p95", "solve_ms_max"),
 def step_time_tails(df: pd.DataFrame) -> pd.DataFrame | None:
     """Per MPC strategy and clock: how many runs meet the tail targets (their p95 step within
     ``TAIL_P95`` x and their largest within ``TAIL_MAX`` x their median step), and the median
-    over runs of the two ratios; clocks the batch did not record are left out."""
+    over runs of the two ratios; clocks the batch did not record are left out. Where the runs
+    record it (``time_stop_steps``), the runs with a solve cut by the wall-time budget: their
+    iterates, and so their outcomes, can differ on another machine or under another load."""
     rows = []
     for strategy, g in df[df["strategy"].str.startswith(MPC_PREFIX)].groupby("strategy"):
         for clock, (c_med, c_p95, c_max) in CLOCKS.items():
@@ -392,6 +394,10 @@ def step_time_tails(df: pd.DataFrame) -> pd.DataFrame | None:
                          "p95 / median (median over runs)": float(r95.median()),
                          "max / median (median over runs)": float(rmax.median()),
                          "max / median (worst run)": float(rmax.max())})
+            if "time_stop_steps" in g.columns:  # recorded since the count was added
+                cut = pd.to_numeric(g["time_stop_steps"], errors="coerce")
+                rows[-1]["runs with a wall-time stop"] = rate_text(
+                    int((cut[ok] > 0).sum()), n)
     return pd.DataFrame(rows) if rows else None
 
 
@@ -517,7 +523,12 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
                 f"real-time targets: p95 <= {TAIL_P95:g} x, max <= {TAIL_MAX:g} x). Wall clock: "
                 "what a control loop waited for on this machine, with the batch's other "
                 "workers running beside it; CPU clock: the step's thread CPU time, which the "
-                "load does not move.", "", markdown_table(tails), ""]
+                "load does not move."
+                + (" 'Runs with a wall-time stop': runs in which a solve was cut by the "
+                   "step's wall-time budget (qp_budget), the one way a run's outcome can "
+                   "depend on the machine; the others repeat exactly."
+                   if "runs with a wall-time stop" in tails.columns else ""),
+                "", markdown_table(tails), ""]
     if "auto_choice" in df.columns:
         auto = df[df["strategy"] == "auto"]
         if len(auto) and auto["auto_choice"].notna().any():

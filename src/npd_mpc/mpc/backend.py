@@ -21,7 +21,7 @@ from ..team import FloatArray
 from .clearance import ClearanceModel
 from .problem import ClearanceRows, MpcProblem, Reference
 
-__all__ = ["Backend", "SolveResult", "Subsolution", "run_phases", "stage_index"]
+__all__ = ["Backend", "SolveResult", "StopCount", "Subsolution", "run_phases", "stage_index"]
 
 T = TypeVar("T")
 
@@ -38,6 +38,14 @@ class Subsolution:
     iterations: int
     violation: float
     detail: str = ""
+
+
+@dataclass
+class StopCount:
+    """How many solves ran into their wall-time budget: one object shared by a backend and its
+    clones (``copy.copy`` keeps it), so it counts a closed-loop MPC's candidates together."""
+
+    count: int = 0
 
 
 @dataclass
@@ -133,6 +141,9 @@ class Backend(ABC):
         self.problem = problem
         self.clearance = clearance
         clearance.prepare(problem.horizon)
+        #: solves (OSQP runs, a retry or rescue apart; IPOPT solves) stopped by the wall-time
+        #: budget: the one place where a closed-loop run's iterates depend on the machine
+        self.time_stops = StopCount()
 
     @abstractmethod
     def _subproblem(

@@ -196,6 +196,7 @@ class IpoptBackend(Backend):
             return Subsolution("failed", None, 0, math.inf, f"IPOPT error: {e}")
         timing["solve"] += time.perf_counter() - t
         raw = str(stats.get("return_status", "unknown"))
+        self.time_stops.count += raw == "Maximum_WallTime_Exceeded"
         iters = int(stats.get("iter_count", 0))
         x = np.asarray(sol["x"]).ravel()
         gval = np.asarray(sol["g"]).ravel()

@@ -45,7 +45,7 @@ from .candidates import (
 )
 from .clearance import ClearanceModel
 from .evasion import evasive_input
-from .problem import MpcProblem, Reference
+from .problem import MpcProblem, Reference, arm_x_lower
 from .references import posture_targets, route_reference, route_speed
 from .settings import MpcSettings
 
@@ -366,15 +366,14 @@ class MpcController(Controller):
         return ref
 
     def _update_x_floor(self, x_abs: FloatArray) -> None:
-        """Set the lower bound on each arm's |X_i| the plans keep from its |X_i| now: mu; for an
-        arm closer than mu to X = 0 (a start inside the band), |X_i| less 1 mm (it may not get
-        closer, and need not reach mu at once), which only rises from step to step, up to mu. A
-        bound taken afresh from |X_i| at every step would let an arm the plans press against it
-        creep towards the singularity by up to 1 mm a step (17 mm in 1.5 s measured). An arm
-        found more than ``X_FLOOR_DIP`` below its bound (after fallback steps) is taken where it
-        is, so that the plans stay feasible."""
-        mu = self.settings.mu
-        fresh = np.where(x_abs >= mu, mu, x_abs - 1e-3)
+        """Set the lower bound on each arm's |X_i| the plans keep from its |X_i| now
+        (:func:`~npd_mpc.mpc.problem.arm_x_lower`, the offline plans' rule: mu; for an arm
+        closer than mu to X = 0, a start inside the band, |X_i| less 1 mm), which only rises
+        from step to step, up to mu. A bound taken afresh from |X_i| at every step would let an
+        arm the plans press against it creep towards the singularity by up to 1 mm a step (17 mm
+        in 1.5 s measured). An arm found more than ``X_FLOOR_DIP`` below its bound (after
+        fallback steps) is taken where it is, so that the plans stay feasible."""
+        fresh = arm_x_lower(x_abs, self.settings.mu)
         floor = self._x_floor
         if floor is None or floor.shape != fresh.shape:
             self._x_floor = fresh
@@ -596,6 +595,7 @@ class MpcController(Controller):
         if self.settings.guided and self.guidance is not None:
             self._replan(t, q)  # timed separately (guidance_time_ms)
         t_call, t_cpu = time.perf_counter(), time.thread_time()
+        stops = self._time_stops()
         z = self.model.z_from_q(q)
         self._update_x_floor(np.abs(pr.arm_x(z)))
         self._pc = z[:2]
@@ -706,12 +706,20 @@ class MpcController(Controller):
         info.update({"mode": mode, "solve_ms": 1e3 * (time.perf_counter() - t_call),
                      "solve_cpu_ms": 1e3 * (time.thread_time() - t_cpu),
                      "route": shown.label if shown is not None else "",
-                     "candidates_solved": len(evaluated)})
+                     "candidates_solved": len(evaluated),
+                     # QP solves this step cut by the wall-time budget (qp_budget): where the
+                     # run's iterates, and so its outcome, depend on the machine's load
+                     "time_stops": self._time_stops() - stops})
         if mode == "safe_stop" and self.safe_stop_reason:
             info["safe_stop_reason"] = self.safe_stop_reason
         self._info = info
         self.results.append(info)
         return u
+
+    def _time_stops(self) -> int:
+        """Solves stopped by the wall-time budget so far, over every candidate's backend (they
+        share the count)."""
+        return 0 if self.backend is None else self.backend.time_stops.count
 
     def _set_prediction(self, c: Candidate, t: float) -> None:
         pr = self.problem
@@ -751,6 +759,9 @@ class MpcController(Controller):
             },
             "solve_time_split_median_ms": parts,
             "mpc_steps": len(self.results),
+            # steps with a QP cut by the wall-time budget: 0 means the run repeats exactly on
+            # any machine (the iteration budgets are deterministic)
+            "time_stop_steps": int(sum(r.get("time_stops", 0) > 0 for r in self.results)),
             "candidates_per_step": float(np.mean([r.get("candidates_solved", 1)
                                                   for r in self.results])) if self.results else 0.0,
             "failures": dict(sorted(self.failures.items())),

@@ -76,6 +76,8 @@ _PHASE_STOPS = ("maximum iterations reached", "solved inaccurate")
 
 #: OSQP's own default time limit [s] (none in practice)
 NO_TIME_LIMIT = 1e10
+#: OSQP's status when a solve ran into its wall-time limit
+TIME_STOP = "run time limit reached"
 
 
 def qp_time_limit(settings: MpcSettings, candidates: int = 1) -> float:
@@ -259,7 +261,13 @@ class OsqpBackend(Backend):
             info = ext.info
             x, y = ext.solution.x, ext.solution.y
         self.polished += int(getattr(info, "status_polish", 0)) == 1
-        return str(info.status), int(info.iter), float(info.prim_res), x, y
+        raw = str(info.status)
+        # cut by the wall-time limit (which counts the update and factorisation before the
+        # iterations): OSQP answers 'solved' or 'solved inaccurate' there when a test holds
+        limit = float(solver.settings.time_limit)
+        if raw == TIME_STOP or (limit < NO_TIME_LIMIT and float(info.run_time) >= limit):
+            self.time_stops.count += 1
+        return raw, int(info.iter), float(info.prim_res), x, y
 
     def solve_qp(self, qp: QpData, x0: FloatArray) -> tuple[str, FloatArray | None, int, float, str]:
         """Solve ``qp`` from the primal guess ``x0`` (and the stored duals) within the budget:
@@ -348,7 +356,7 @@ class OsqpBackend(Backend):
         (status ``raw``), keeping its duals for the next solve's warm start when it is used."""
         status = _STATUS.get(raw)
         if status is None:  # maximum iterations / time limit / non-convex
-            self.budget_stops += raw in ("maximum iterations reached", "run time limit reached")
+            self.budget_stops += raw in ("maximum iterations reached", TIME_STOP)
             ok = math.isfinite(prim) and prim <= self.accept_residual
             status = "inaccurate" if ok else "failed"
         w = None

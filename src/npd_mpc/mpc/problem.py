@@ -49,6 +49,19 @@ __all__ = ["ClearanceRows", "Layout", "MpcProblem", "QpData", "Reference", "wrap
 INF = 1e20  # "no bound" (OSQP clips to its own infinity)
 
 
+#: How far [m] below its |X_i| an arm that starts inside the band |X_i| < mu is bounded.
+X_BAND_SLACK = 1e-3
+
+
+def arm_x_lower(x_abs: ArrayLike, mu: float) -> FloatArray:
+    """The lower bound on s_i X_i of arms at |X_i| = ``x_abs`` [m]: ``mu``, or for an arm
+    closer than mu to X = 0 its |X_i| less :data:`X_BAND_SLACK` (it may not get closer, and need
+    not reach mu at once: a start inside the band stays solvable). An arm at or above mu gets
+    mu, which it satisfies."""
+    a = np.asarray(x_abs, dtype=float)
+    return np.where(a >= mu, mu, a - X_BAND_SLACK)
+
+
 def wrap_to(angle: ArrayLike, around: ArrayLike) -> FloatArray:
     """``angle`` shifted by multiples of 2 pi to lie within pi of ``around`` [rad]."""
     a = np.asarray(angle, dtype=float)
@@ -789,9 +802,7 @@ class MpcProblem:
             return np.asarray(ref.x_sign, dtype=float), np.asarray(ref.x_lower, dtype=float)
         x0 = self.arm_x(z0)
         sign = np.where(x0 < 0.0, -1.0, 1.0)
-        mu = self.settings.mu
-        lower = np.minimum(mu, np.abs(x0) - 1e-3)
-        return sign, lower
+        return sign, arm_x_lower(np.abs(x0), self.settings.mu)
 
     def qp(
         self,
