@@ -707,8 +707,8 @@ class MpcController(Controller):
                      "solve_cpu_ms": 1e3 * (time.thread_time() - t_cpu),
                      "route": shown.label if shown is not None else "",
                      "candidates_solved": len(evaluated),
-                     # QP solves this step cut by the wall-time budget (qp_budget): where the
-                     # run's iterates, and so its outcome, depend on the machine's load
+                     # solves this step cut by the wall-time budget (qp_budget): where the
+                     # run's iterates, and so its outcome, can depend on the machine's load
                      "time_stops": self._time_stops() - stops})
         if mode == "safe_stop" and self.safe_stop_reason:
             info["safe_stop_reason"] = self.safe_stop_reason
@@ -759,8 +759,8 @@ class MpcController(Controller):
             },
             "solve_time_split_median_ms": parts,
             "mpc_steps": len(self.results),
-            # steps with a QP cut by the wall-time budget: 0 means the run repeats exactly on
-            # any machine (the iteration budgets are deterministic)
+            # steps with a solve cut by the wall-time budget: 0 means the run repeats exactly
+            # on any machine (the iteration budgets are deterministic)
             "time_stop_steps": int(sum(r.get("time_stops", 0) > 0 for r in self.results)),
             "candidates_per_step": float(np.mean([r.get("candidates_solved", 1)
                                                   for r in self.results])) if self.results else 0.0,

@@ -44,7 +44,7 @@ from ..reduced import ReducedModel
 from ..team import FloatArray, NumericFunction, arm_xy
 from .settings import MpcSettings
 
-__all__ = ["ClearanceRows", "Layout", "MpcProblem", "QpData", "Reference", "wrap_to"]
+__all__ = ["ClearanceRows", "Layout", "MpcProblem", "QpData", "Reference", "arm_x_lower", "wrap_to"]
 
 INF = 1e20  # "no bound" (OSQP clips to its own infinity)
 
