@@ -526,7 +526,7 @@ def summary_markdown(df: pd.DataFrame, meta: dict[str, Any], figures: list[Path]
                 "load does not move."
                 + (" 'Runs with a wall-time stop': runs in which a solve was cut by the "
                    "step's wall-time budget (qp_budget), the one way a run's outcome can "
-                   "depend on the machine; the others repeat exactly."
+                   "depend on the machine's load; the others repeat exactly."
                    if "runs with a wall-time stop" in tails.columns else ""),
                 "", markdown_table(tails), ""]
     if "auto_choice" in df.columns:

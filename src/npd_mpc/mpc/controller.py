@@ -760,7 +760,7 @@ class MpcController(Controller):
             "solve_time_split_median_ms": parts,
             "mpc_steps": len(self.results),
             # steps with a solve cut by the wall-time budget: 0 means the run repeats exactly
-            # on any machine (the iteration budgets are deterministic)
+            # whatever the load (the iteration budgets are deterministic)
             "time_stop_steps": int(sum(r.get("time_stops", 0) > 0 for r in self.results)),
             "candidates_per_step": float(np.mean([r.get("candidates_solved", 1)
                                                   for r in self.results])) if self.results else 0.0,
