@@ -17,7 +17,7 @@ from npd_mpc.cli import main as cli_main
 from npd_mpc.mpc import MpcSettings
 from npd_mpc.mpc.backend import Subsolution
 from npd_mpc.mpc.controller import MpcController, build_mpc_controller, mode_shares
-from npd_mpc.mpc.problem import MpcProblem
+from npd_mpc.mpc.problem import MpcProblem, arm_x_lower
 from npd_mpc.run import run_scenario
 from npd_mpc.scenario import load_scenario
 from npd_mpc.simulate import simulate
@@ -343,9 +343,8 @@ def test_offline_plans_and_the_closed_loop_bound_an_arm_by_one_rule() -> None:
     """The first bound the controller takes and the offline plans' (MpcProblem.x_bounds) are
     the same for arms inside the band, at mu, just above it (0.5 mm: the rules differed there,
     the offline one allowing 0.5 mm under mu) and far out (mu = 0.3 m). Exact arithmetic, 1e-12."""
-    from npd_mpc.mpc.problem import arm_x_lower
-
-    ctrl = build_mpc_controller(load_scenario("bench-standard").with_settings({"mu": 0.3}), "osqp")
+    sc = load_scenario("bench-standard")
+    ctrl = build_mpc_controller(sc.with_settings({"mu": 0.3}), "osqp")
     x_abs = np.array([0.2, 0.2995, 0.3, 0.3005, 0.31, 0.8])
     expected = [0.199, 0.2985, 0.3, 0.3, 0.3, 0.3]
     assert arm_x_lower(x_abs, 0.3) == pytest.approx(expected, abs=1e-12)
@@ -353,7 +352,7 @@ def test_offline_plans_and_the_closed_loop_bound_an_arm_by_one_rule() -> None:
     ctrl._update_x_floor(x_abs)
     assert ctrl._x_floor == pytest.approx(expected, abs=1e-12)
     # the offline rule on the bench's start, with mu set 0.5 mm under robot 0's |X_0|
-    q0 = load_scenario("bench-standard").q0_array()
+    q0 = sc.q0_array()
     ctrl.reset(0.0, q0)
     assert ctrl.model is not None and ctrl.problem is not None
     z = ctrl.model.z_from_q(q0)
@@ -385,7 +384,7 @@ def test_an_arm_the_plans_press_against_mu_stays_there_in_closed_loop() -> None:
 @pytest.mark.parametrize("solver", ["osqp", "ipopt"])
 def test_steps_whose_solves_hit_the_wall_time_budget_are_recorded(solver: str) -> None:
     """A solve cut by the wall-time budget (qp_budget) is the one way a run's iterates depend on
-    the machine: each step records how many of its solves were (``time_stops``), and the run
+    the machine's load: each step records how many of its solves were (``time_stops``), and the run
     how many steps had one (``time_stop_steps``). With a 10 us budget every step's solve is cut
     (the plan before the first step has none); with the largest budget (1 s a QP, against a
     few ms) none is."""
