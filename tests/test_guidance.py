@@ -404,6 +404,30 @@ def test_route_queries_vectorised_and_clamped():
     assert e.length == pytest.approx(9.0) and np.allclose(e.end, [3.0, 6.0])
 
 
+@pytest.mark.parametrize("open_end", [False, True])
+def test_one_point_queries_are_the_vectorised_ones_bit_for_bit(open_end):
+    """project / point / distance of one point or one arc length take a path of their own (the
+    control step's); it must give the vectorised answer exactly, not just closely (the closed
+    loop's iterates depend on it), at vertices, beyond both ends and off the polyline."""
+    rng = np.random.default_rng(11)
+    pts = np.cumsum(rng.normal(size=(9, 2)), axis=0)
+    r = Route("x", "detour", pts, open_end=open_end)
+    probes = np.vstack([pts, pts + rng.normal(size=pts.shape) * 1e-7,
+                        rng.normal(size=(40, 2)) * 4.0 + pts.mean(axis=0),
+                        pts[-1] + 5.0 * (pts[-1] - pts[-2]), pts[0] - 5.0 * (pts[1] - pts[0])])
+    batch = r.project(probes)
+    for p, s_batch in zip(probes, batch):
+        s = r.project(p)
+        assert isinstance(s, float) and s == s_batch
+        q = r.point(r.project(probes[None, 0]))  # (1,) -> (1, 2): the vectorised path
+        assert q.shape == (1, 2)
+        assert np.array_equal(r.point(s), r.point(np.array([s]))[0])
+        assert r.distance(p) == r.distance(p[None, :])[0]
+    for s in [-1.0, 0.0, *r._s0.tolist(), r.length + 2.0, float(np.float64(1.3))]:
+        assert np.array_equal(r.point(s), r.point(np.array([s]))[0])
+    assert r.distance(pts[3]) == 0.0
+
+
 # ------------------------------------------------------------------------------ errors, drawing
 def test_bad_input_clear_errors():
     sc = thesis_with([cylinder(7.0, -0.2, 1.0)])

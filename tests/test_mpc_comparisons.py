@@ -136,20 +136,35 @@ def _run(sc: Scenario, ctrl, duration: float):
                     control_period=sc.control_period, world=world)
 
 
-@pytest.mark.parametrize("tall", [False, True])
-def test_a_step_carries_one_whole_solve_and_at_most_one_comparison_phase(monkeypatch,
-                                                                          tall) -> None:
+@pytest.mark.parametrize("tall, wait", [(False, None), (True, None), (True, (1, 1))])
+def test_a_step_carries_one_whole_solve_and_at_most_one_comparison_phase(monkeypatch, tall,
+                                                                          wait) -> None:
+    """``wait`` = (comparison_wait_iterations, comparison_max_wait): with (1, 1) every step
+    whose active QP took more than one iteration makes the comparisons wait, one step in a row
+    at most; a step that waited carries no comparison phase, and the others carry them in
+    order. (With None, the scenario's own: only a hard QP makes them wait.)"""
     sc = _scenario(tall)
+    if wait is not None:
+        sc = sc.with_settings({"comparison_wait_iterations": wait[0],
+                               "comparison_max_wait": wait[1]})
     spy = _Spy(monkeypatch, build_mpc_controller(sc, "osqp"))
     res = _run(sc, spy, 6.0)
     assert res.status == "completed"
     st = sc.strategy
+    waited = [bool(r["comparisons_waited"]) for r in res.info]
+    if wait is not None:
+        runs = "".join("w" if w else "." for w in waited).split(".")
+        assert sum(waited) >= 10 and max(len(r) for r in runs) == wait[1], runs
+    else:
+        assert not any(w for w, r in zip(waited, res.info)
+                       if r["iterations"] <= st.comparison_wait_iterations)
     chunk, cap = st.alternative_phase_iterations, st.alternative_max_iter
     whole = ["rows", "load", "iterate"]
     started: dict[int, int] = {}
     loaded: dict[int, int] = {}
     done: dict[int, int] = {}  # ADMM iterations so far
     finished = split = 0
+    step = -1  # the steps in which the comparisons advanced (not those where they waited)
     for k, info in enumerate(res.info):
         work = spy.work(k)
         full = [b for b, w in work.items() if w == whole]
@@ -157,17 +172,22 @@ def test_a_step_carries_one_whole_solve_and_at_most_one_comparison_phase(monkeyp
         assert len(parts) <= 1 and all(len(w) == 1 for w in parts.values()), (k, work)
         if len(full) > 1:  # every candidate solved: the active one was not usable
             assert info["candidates_solved"] == len(full) and not parts
+        if info["comparisons_waited"]:  # the active QP was hard: no comparison phase
+            assert not parts and info["candidates_solved"] == len(full), (k, work)
+            assert info["iterations"] > st.comparison_wait_iterations
+            continue
+        step += 1
         counted = info["candidates_solved"] - len(full)
         for b, (what,) in parts.items():
             if what == "rows":
-                started[b], done[b] = k, 0
+                started[b], done[b] = step, 0
                 assert counted == 0
             elif what == "load":  # the linearisation in the step between
-                assert started.get(b) == k - 2 and counted == 0
-                loaded[b] = k
+                assert started.get(b) == step - 2 and counted == 0
+                loaded[b] = step
             else:  # iterations, at most ``chunk`` a step, up to the cap
                 ((its, raw),) = [(n, r) for who, n, r in spy.admm[k] if id(who) == b]
-                assert loaded[b] == k - 1 - done[b] // chunk
+                assert loaded[b] == step - 1 - done[b] // chunk
                 assert its <= chunk and done[b] + its <= cap
                 done[b] += its
                 stopped = raw in ("maximum iterations reached", "solved inaccurate")
@@ -177,8 +197,11 @@ def test_a_step_carries_one_whole_solve_and_at_most_one_comparison_phase(monkeyp
                     split += done[b] > chunk
                     finished += 1
                     del started[b], loaded[b]
-    assert finished >= 5, finished  # the bench's detours are compared all along
-    assert split >= 1, split  # and at least one comparison's iterations took several steps
+    # the bench's detours are compared all along (comparisons that wait take longer, and a
+    # re-plan every second restarts one that has not finished)
+    assert finished >= (5 if wait is None else 1), finished
+    # and at least one comparison's iterations took several steps
+    assert split >= (1 if wait is None else 0), split
 
 
 def test_a_switch_won_by_a_comparison_applies_at_the_next_solve(monkeypatch) -> None:

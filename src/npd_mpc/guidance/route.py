@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
@@ -89,6 +90,13 @@ class Route:
         self._seg_len = np.hypot(seg[:, 0], seg[:, 1])
         self._tan = seg / self._seg_len[:, None]
         self._s0 = np.concatenate([[0.0], np.cumsum(self._seg_len)])
+        # the single-point queries' operands, split by coordinate (the control step's path)
+        self._ax, self._ay = p[:-1, 0].copy(), p[:-1, 1].copy()
+        self._tx, self._ty = self._tan[:, 0].copy(), self._tan[:, 1].copy()
+        self._hi = self._seg_len.copy()
+        if self.open_end:
+            self._hi[-1] = np.inf
+        self._s0_list = self._s0.tolist()
         if math.isnan(self.cost):
             self.cost = self.length
 
@@ -109,14 +117,19 @@ class Route:
         return self.points[-1].copy()
 
     def _clamp(self, s: FloatArray) -> FloatArray:
-        return np.clip(s, 0.0, np.inf if self.open_end else self.length)
+        # np.minimum(np.maximum(.)) is np.clip without its Python-level overhead
+        return np.minimum(np.maximum(s, 0.0), np.inf if self.open_end else self.length)
 
     def _segment(self, s: FloatArray) -> NDArray[np.int64]:
         j = np.searchsorted(self._s0, s, side="right") - 1
-        return np.clip(j, 0, len(self._seg_len) - 1)
+        return np.minimum(np.maximum(j, 0), len(self._seg_len) - 1)
 
     def point(self, s: ArrayLike) -> FloatArray:
         """Point(s) at arc length(s) ``s`` [m]: shape (2,) for a scalar, (K, 2) for (K,)."""
+        if isinstance(s, float):  # one arc length (a float or numpy float64): the same arithmetic
+            ss = min(max(s, 0.0), math.inf if self.open_end else self.length)
+            j = min(max(bisect.bisect_right(self._s0_list, ss) - 1, 0), len(self._seg_len) - 1)
+            return self.points[j] + (ss - self._s0[j]) * self._tan[j]
         ss = self._clamp(np.asarray(s, dtype=float))
         j = self._segment(ss)
         return self.points[j] + (ss - self._s0[j])[..., None] * self._tan[j]
@@ -136,15 +149,18 @@ class Route:
         (K, 2).
         With ``open_end`` the last segment continues beyond the end."""
         pts = np.asarray(p, dtype=float)
+        if pts.shape == (2,):  # one point: the same arithmetic without the (K, S, 2) arrays
+            rx, ry = pts[0] - self._ax, pts[1] - self._ay
+            u = np.minimum(np.maximum(rx * self._tx + ry * self._ty, 0.0), self._hi)
+            dx, dy = rx - u * self._tx, ry - u * self._ty
+            j = int(np.argmin(dx * dx + dy * dy))
+            return float(self._s0[j] + u[j])
         single = pts.ndim == 1
         P = pts.reshape(-1, 2)
         a = self.points[:-1]
         rel = P[:, None, :] - a[None, :, :]  # (K, S, 2)
         u = np.einsum("ksi,si->ks", rel, self._tan)
-        hi = np.broadcast_to(self._seg_len, u.shape).copy()
-        if self.open_end:
-            hi[:, -1] = np.inf
-        u = np.clip(u, 0.0, hi)
+        u = np.clip(u, 0.0, self._hi)
         d = rel - u[..., None] * self._tan[None, :, :]
         dist = np.einsum("ksi,ksi->ks", d, d)
         j = np.argmin(dist, axis=1)

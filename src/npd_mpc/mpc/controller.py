@@ -192,6 +192,7 @@ class MpcController(Controller):
         #: per robot, the lower bound on s_i X_i the plans keep (:meth:`_update_x_floor`)
         self._x_floor: FloatArray | None = None
         self._pending: list[tuple[Candidate, Generator[None, None, None]]] = []
+        self._waited = 0  # steps in a row the comparisons waited (comparison_wait_iterations)
         self._deferred_why = ""  # why the active candidate was chosen, until its plan applies
         self._warming = False
         self._now = 0.0
@@ -478,6 +479,25 @@ class MpcController(Controller):
         self._pending = [(c, g) for c, g in live if c not in finished]
         return finished
 
+    def _comparisons_wait(self, full: list[Candidate], due: list[Candidate]) -> bool:
+        """Whether this step's comparisons wait (do not advance, and none starts): the
+        active candidate alone was solved in full, its QP took more than
+        ``comparison_wait_iterations`` ADMM iterations (a hard QP: the step has no time to
+        spare), and they have waited fewer than ``comparison_max_wait`` steps in a row. (When
+        other candidates were solved in full, :meth:`_compare` runs to drop their comparisons.)"""
+        s = self.settings
+        act = self.active
+        hard = (s.comparison_wait_iterations > 0 and bool(self._pending or due)
+                and len(full) == 1 and full[0] is act and act is not None
+                and hasattr(act.backend, "phase_iterations")  # the OSQP backend's phased QPs
+                and act.result is not None
+                and act.result.iterations > s.comparison_wait_iterations)
+        if hard and self._waited < s.comparison_max_wait:
+            self._waited += 1
+            return True
+        self._waited = 0
+        return False
+
     def _carrot_speed(self, c: Candidate, z: FloatArray) -> float:
         """The speed of the candidate's reference point along its route [m/s]: its route speed,
         raised (up to ``route_speed_max`` times the command and 0.95 u_max) when the rest of the
@@ -607,7 +627,8 @@ class MpcController(Controller):
         full, due = self._schedule()
         for c in full:
             self._solve(c, z, t, target)
-        finished = self._compare(due, full, z, t, target)
+        waited = self._comparisons_wait(full, due)
+        finished = [] if waited else self._compare(due, full, z, t, target)
         # (a comparison competes only with an active candidate usable now: when that fails,
         # every other candidate is solved afresh below)
         evaluated = full + finished if any(c.usable for c in full) else list(full)
@@ -707,6 +728,8 @@ class MpcController(Controller):
                      "solve_cpu_ms": 1e3 * (time.thread_time() - t_cpu),
                      "route": shown.label if shown is not None else "",
                      "candidates_solved": len(evaluated),
+                     # the comparisons did not advance: the active QP was hard
+                     "comparisons_waited": waited,
                      # solves this step cut by the wall-time budget (qp_budget): where the
                      # run's iterates, and so its outcome, can depend on the machine's load
                      "time_stops": self._time_stops() - stops})

@@ -89,12 +89,13 @@ def route_reference(
         s = np.minimum(s, route.length)
     r = np.asarray(route.point(s), dtype=float).reshape(h + 1, 2)
     tang = np.asarray(route.tangent(s), dtype=float).reshape(h + 1, 2)
-    nrm = np.stack([-tang[:, 1], tang[:, 0]], axis=1)
+    nrm = np.empty_like(tang)
+    nrm[:, 0], nrm[:, 1] = -tang[:, 1], tang[:, 0]
     tw = (w_contour * nrm[:, :, None] * nrm[:, None, :]
           + w_lag * tang[:, :, None] * tang[:, None, :])
     # stage velocities: the carrot's displacement over each stage (exact on straight pieces,
     # slows to the goal with end = "stop")
-    v_ref = np.diff(r, axis=0) / problem.steps[:, None]
+    v_ref = (r[1:] - r[:-1]) / problem.steps[:, None]
     heading = np.arctan2(tang[1:, 1], tang[1:, 0])  # (H,)
     n = problem.n
     phis = np.asarray(z[2::3][:n], dtype=float)
@@ -103,7 +104,7 @@ def route_reference(
     # to the current headings, each later one within pi of the one before
     target = heading[:, None] + back[None, :]  # (H, N)
     first = wrap_to(target[0], phis)
-    steps = wrap_to(np.diff(target, axis=0), 0.0)
+    steps = wrap_to(target[1:] - target[:-1], 0.0)
     phi_ref = np.concatenate([first[None, :], first[None, :] + np.cumsum(steps, axis=0)])
     ref = Reference(v_ref=v_ref, phi_ref=phi_ref, u_prev=np.asarray(u_prev, dtype=float),
                     track=r, track_weight=tw, x_sign=np.asarray(x_sign, dtype=float),

@@ -170,6 +170,26 @@ class MpcSettings(ValidatedModel):
         "runs), the same arrivals and contacts; a comparison then ends six steps after it "
         "starts, not three.",
     )
+    comparison_wait_iterations: int = Field(
+        default=30,
+        ge=0,
+        description="A step whose active QP took more than this many ADMM iterations does not "
+        "advance the comparisons (OSQP backend): their next phase waits for a step with time to "
+        "spare, at most comparison_max_wait steps in a row. 0: never wait. Hard steps were "
+        "where the comparisons' phases landed (0.7-3.3 ms of them in a hard step against "
+        "0.02 ms in a median one, in five generated runs). Against 0 (benchmarks/hard_qps.py): "
+        "on 320 generated runs (seeds 7, 13, 29, 31; comparison_max_wait 5) 311 against 307 "
+        "runs within both step-time targets (measured), on 80 (seeds 51, 53) 76 against 76 "
+        "(modelled 77 against 76); in both the same ADMM iterations, arrivals and clearances.",
+    )
+    comparison_max_wait: int = Field(
+        default=2,
+        ge=0,
+        description="The most control steps in a row the comparisons wait "
+        "(comparison_wait_iterations): in a stretch of hard QPs a comparison still advances "
+        "every third step (2), so it takes at most three times as long. On 80 generated runs "
+        "(seeds 51, 53) 2 and 5 gave the same figures.",
+    )
     switch_reach: float = Field(
         default=2.0,
         gt=0.0,
