@@ -416,14 +416,14 @@ def test_one_point_queries_are_the_vectorised_ones_bit_for_bit(open_end):
                         rng.normal(size=(40, 2)) * 4.0 + pts.mean(axis=0),
                         pts[-1] + 5.0 * (pts[-1] - pts[-2]), pts[0] - 5.0 * (pts[1] - pts[0])])
     batch = r.project(probes)
+    q = r.point(r.project(probes[None, 0]))  # (1,) -> (1, 2): the vectorised path
+    assert q.shape == (1, 2)
     for p, s_batch in zip(probes, batch):
         s = r.project(p)
         assert isinstance(s, float) and s == s_batch
-        q = r.point(r.project(probes[None, 0]))  # (1,) -> (1, 2): the vectorised path
-        assert q.shape == (1, 2)
         assert np.array_equal(r.point(s), r.point(np.array([s]))[0])
         assert r.distance(p) == r.distance(p[None, :])[0]
-    for s in [-1.0, 0.0, *r._s0.tolist(), r.length + 2.0, float(np.float64(1.3))]:
+    for s in [-1.0, 0.0, *r._s0.tolist(), r.length + 2.0, np.float64(1.3)]:  # numpy's too
         assert np.array_equal(r.point(s), r.point(np.array([s]))[0])
     assert r.distance(pts[3]) == 0.0
 
