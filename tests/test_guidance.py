@@ -426,6 +426,10 @@ def test_one_point_queries_are_the_vectorised_ones_bit_for_bit(open_end):
     for s in [-1.0, 0.0, *r._s0.tolist(), r.length + 2.0, np.float64(1.3)]:  # numpy's too
         assert np.array_equal(r.point(s), r.point(np.array([s]))[0])
     assert r.distance(pts[3]) == 0.0
+    # frame: point and tangent from one segment search, the same arrays to the bit
+    ss = np.concatenate([[-1.0, r.length + 2.0], r._s0, rng.uniform(0.0, r.length, 30)])
+    p_f, t_f = r.frame(ss)
+    assert np.array_equal(p_f, r.point(ss)) and np.array_equal(t_f, r.tangent(ss))
 
 
 # ------------------------------------------------------------------------------ errors, drawing

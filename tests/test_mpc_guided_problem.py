@@ -165,6 +165,47 @@ def test_route_reference_follows_the_route(team_model) -> None:
     assert stop.v_ref[-1] == pytest.approx([0.0, 0.0], abs=1e-12)
 
 
+def test_route_reference_of_a_guidance_route_is_the_same_by_every_path(team_model) -> None:
+    """route_reference takes the guidance Route's points and tangents from one segment search
+    (Route.frame) and the object's arc length from the caller when given (s0, which the control
+    step has already): both give the Reference of the point / tangent / project path exactly,
+    round a corner and at the route's end, and of the independent Polyline closely."""
+    from npd_mpc.guidance import Route
+
+    _, model, z0 = team_model
+    pr = MpcProblem(model, MpcSettings(horizon=10, step=0.1))
+    p0 = z0[:2]
+    pts = np.array([p0 - [1.0, 0.2], p0 + [0.5, 0.1], p0 + [0.9, 3.0], p0 + [-2.0, 4.0]])
+
+    class Bare:  # a route with only the protocol's methods: no frame
+        def __init__(self, r):
+            self.r, self.length = r, r.length
+
+        def project(self, p):
+            return self.r.project(p)
+
+        def point(self, s):
+            return self.r.point(s)
+
+        def tangent(self, s):
+            return self.r.tangent(s)
+
+    kw = dict(w_contour=3.0, w_lag=0.5, x_sign=np.array([1.0, -1.0, 1.0]),
+              x_lower=np.full(3, 0.3))
+    for end in ("continue", "stop"):
+        route = Route("r", "detour", pts)
+        args = (pr, z0, 0.0, route, 2.0, np.linspace(-0.1, 0.1, model.n_u))
+        ref = route_reference(*args, end=end, **kw)
+        bare = route_reference(pr, z0, 0.0, Bare(route), 2.0, args[5], end=end, **kw)
+        given = route_reference(*args, end=end, s0=route.project(z0[:2]), **kw)
+        for other in (bare, given):
+            for name in ("v_ref", "phi_ref", "track", "track_weight"):
+                assert np.array_equal(getattr(ref, name), getattr(other, name)), (end, name)
+        poly = route_reference(pr, z0, 0.0, Polyline(pts), 2.0, args[5], end=end, **kw)
+        np.testing.assert_allclose(ref.track, poly.track, atol=1e-12)
+        np.testing.assert_allclose(ref.phi_ref, poly.phi_ref, atol=1e-12)
+
+
 def test_x_rows_keep_each_arm_on_its_side(team_model) -> None:
     """s_i X_i >= lower: an arm behind its platform (X < 0) is kept at X <= -mu; the rows are
     exact linearisations of s_i X_i."""

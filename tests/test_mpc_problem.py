@@ -8,6 +8,8 @@ the clearances (step 1e-6) match gradients to 1e-5 (the geometry layer's own tol
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pydantic
 import pytest
@@ -220,6 +222,15 @@ def test_goal_reference_slows_down_on_arrival(bench) -> None:
     travelled = ref.v_ref.sum(axis=0) * pr.step
     assert travelled == pytest.approx([0.25, 0.0], abs=1e-12)
     assert np.all(np.hypot(*ref.v_ref.T) <= 1.0 + 1e-12)
+    # the goal's cost term, and only it, is what the goal adds to the cost:
+    # w_goal sum_k omega_k |p_c,k - goal_k|^2 over the stage points k = 1..H
+    pr = MpcProblem(model, s.model_copy(update={"w_goal": 2.5}))  # (off by default)
+    zbar, ubar = _guess(pr, z0)
+    w = pr.layout.join(zbar, ubar)
+    no_goal = dataclasses.replace(ref, goal=None)
+    term = 2.5 * float(np.sum(pr.omega * np.sum((zbar[1:, :2] - ref.goal[1:]) ** 2, axis=1)))
+    assert term > 1e-3
+    assert pr.cost(w, ref) - pr.cost(w, no_goal) == pytest.approx(term, rel=1e-10)
 
 
 def _world(team: Team) -> World:

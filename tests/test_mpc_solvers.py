@@ -553,6 +553,14 @@ def test_a_qp_out_of_range_fails_without_reaching_the_solver(
     assert why is not None and "dynamics row" in why and "3e+10" in why
     nan_q = QpData(good.P, np.full(6, np.nan), good.A, good.l, good.u, good.row_blocks)
     assert "not finite" in (nan_q.out_of_range() or "")
+    # a non-finite entry of P or A is caught too (A's through its largest magnitude)
+    for bad_entry in (np.inf, -np.inf, np.nan):
+        p_bad, a_bad = good.P.copy(), good.A.copy()
+        p_bad.data[0] = bad_entry
+        a_bad.data[-1] = bad_entry
+        for qp_bad in (QpData(p_bad, good.q, good.A, good.l, good.u, good.row_blocks),
+                       QpData(good.P, good.q, a_bad, good.l, good.u, good.row_blocks)):
+            assert "not finite" in (qp_bad.out_of_range() or ""), bad_entry
 
     pr, cm, _ = _problem(qp_solver=solver)
     be = OsqpBackend(pr, cm) if solver == "osqp" else QpsolversBackend(pr, cm)

@@ -139,6 +139,14 @@ class Route:
         ss = self._clamp(np.asarray(s, dtype=float))
         return self._tan[self._segment(ss)]
 
+    def frame(self, s: ArrayLike) -> tuple[FloatArray, FloatArray]:
+        """(:meth:`point`, :meth:`tangent`) at arc lengths ``s`` (K,) [m], from one segment
+        search."""
+        ss = self._clamp(np.asarray(s, dtype=float))
+        j = self._segment(ss)
+        tan = self._tan[j]
+        return self.points[j] + (ss - self._s0[j])[..., None] * tan, tan
+
     def heading(self, s: ArrayLike) -> FloatArray:
         """Heading(s) of the tangent at ``s`` [rad]."""
         t = self.tangent(s)

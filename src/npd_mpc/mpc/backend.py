@@ -235,6 +235,8 @@ class Backend(ABC):
             if sub.status not in OK_STATUSES or sub.w is None:
                 break
             w_best = sub.w
+            if sqp == iterations and callback is None:
+                break  # the last iteration: its step is not needed
             zz, uu, _ = lay.split(sub.w)
             step = max(float(np.abs(zz - zbar).max()), float(np.abs(uu - ubar).max()))
             zbar, ubar = zz.copy(), uu.copy()

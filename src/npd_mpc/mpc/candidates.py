@@ -60,13 +60,15 @@ class Candidate:
     backoff: int = 1  # solves between comparisons (doubles while it loses clearly)
     wait: int = 0  # solves until its next comparison
 
-    def guess(self, t: float, problem: MpcProblem, default: FloatArray) -> FloatArray:
+    def guess(self, t: float, problem: MpcProblem, default: FloatArray,
+              index: np.ndarray | None = None) -> FloatArray:
         """Inputs (H, n_u) to linearise at, at time ``t``: the last plan shifted by the elapsed
         time onto the stage grid (each new stage takes the planned input of the old stage that
-        contains its start), or ``default`` when there is none."""
+        contains its start; ``index``: that map, :func:`problem_shift`, when already known), or
+        ``default`` when there is none."""
         if self.plan_u is None:
             return default
-        return self.plan_u[problem_shift(problem, t - self.plan_t)]
+        return self.plan_u[problem_shift(problem, t - self.plan_t) if index is None else index]
 
     def forget(self) -> None:
         """Drop the plan and the warm start (the candidate starts cold next time)."""

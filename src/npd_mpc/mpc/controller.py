@@ -357,9 +357,10 @@ class MpcController(Controller):
             ref = pr.reference(z, self.velocity, self._u_prev, target, self._heading)
         else:
             w_c = s.w_line_contour if c.kind == "line" else s.w_contour
+            s_now = c.route.project(z[:2])  # the object's progress, for both
             ref = route_reference(
-                pr, z, self._now, c.route, self._carrot_speed(c, z), self._u_prev,
-                w_contour=w_c, w_lag=s.w_lag,
+                pr, z, self._now, c.route, self._carrot_speed(c, z, s_now), self._u_prev,
+                w_contour=w_c, w_lag=s.w_lag, s0=s_now,
                 x_sign=sign, x_lower=lower, end="stop" if self.targets else "continue",
                 posture=c.posture,
             )
@@ -415,10 +416,11 @@ class MpcController(Controller):
         ref = self._reference(c, z, target)
         default = np.zeros((pr.horizon, self.team.n_u))
         default[:, :2] = ref.v_ref
-        ubar = c.guess(t, pr, default)
+        index = None if c.plan_u is None else problem_shift(pr, t - c.plan_t)
+        ubar = c.guess(t, pr, default, index)
         shift = getattr(c.backend, "shift_duals", None)
-        if shift is not None and c.plan_u is not None:
-            shift(problem_shift(pr, t - c.plan_t))
+        if shift is not None and index is not None:
+            shift(index)
         try:
             zbar = pr.rollout(z, ubar)
             if not np.isfinite(zbar).all():
@@ -498,14 +500,16 @@ class MpcController(Controller):
         self._waited = 0
         return False
 
-    def _carrot_speed(self, c: Candidate, z: FloatArray) -> float:
+    def _carrot_speed(self, c: Candidate, z: FloatArray, s_now: Any = None) -> float:
         """The speed of the candidate's reference point along its route [m/s]: its route speed,
         raised (up to ``route_speed_max`` times the command and 0.95 u_max) when the rest of the
         route could not be covered in the time left at that speed (it catches up after being
-        held back)."""
+        held back). ``s_now``: the route's arc length at the object centre, when known."""
         s = self.settings
         left = self._t0 + self.duration - self._now
-        rest = float(c.route.length) - float(np.asarray(c.route.project(z[:2])).reshape(()))
+        if s_now is None:
+            s_now = c.route.project(z[:2])
+        rest = float(c.route.length) - float(np.asarray(s_now).reshape(()))
         need = rest / left if left > 1e-6 else 0.0
         cap = max(min(s.route_speed_max * self.speed, 0.95 * s.u_max), self.speed)
         return float(min(max(c.speed, need), cap))

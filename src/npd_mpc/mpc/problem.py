@@ -280,14 +280,13 @@ class QpData:
     def out_of_range(self, limit: float = QP_ENTRY_LIMIT) -> str | None:
         """Why the QP is not worth a solver's time, or None: a non-finite entry, or a
         constraint-matrix entry beyond ``limit`` (:data:`QP_ENTRY_LIMIT`)."""
-        if not (np.isfinite(self.A.data).all() and np.isfinite(self.P.data).all()
+        a = self.A.data
+        big = float(np.abs(a).max()) if a.size else 0.0  # nan or inf when an entry is
+        if not (math.isfinite(big) and np.isfinite(self.P.data).all()
                 and np.isfinite(self.q).all()):
             return "QP data not finite (the linearisation point left the model's range)"
-        if self.A.nnz == 0:
-            return None
-        k = int(np.argmax(np.abs(self.A.data)))
-        big = float(abs(self.A.data[k]))
         if big > limit:
+            k = int(np.argmax(np.abs(a)))
             row = int(self.A.indices[k])  # CSC: the row of data entry k
             block = next((name for name, sl in self.row_blocks.items()
                           if sl.start <= row < sl.stop), "constraint")
@@ -665,30 +664,30 @@ class MpcProblem:
             self._ws = w
         return w
 
+    def _weights(self) -> _CostWeights:
+        """The cost's reference-independent arrays (:class:`_CostWeights`), derived once."""
+        w = self.__dict__.get("_cw")
+        if w is None:
+            w = self._cw = _CostWeights.of(self)
+        return w
+
     def _diag_and_xy(self, ref: Reference) -> tuple[FloatArray, FloatArray]:
         """Half the Hessian's diagonal (n_w,) and the (x, y) couplings (H+1,) for ``ref``."""
-        s, lay, n = self.settings, self.layout, self.n
-        h, nu = lay.horizon, lay.n_u
-        diag = np.zeros(lay.n_w)
-        uu = diag[lay.u0 : lay.s0].reshape(h, nu)
-        uu[:, :2] += s.w_track * self.omega[:, None]
-        uu[:, 2:] += s.w_internal * self.omega[:, None]
-        uu += s.w_rate
-        uu[:-1] += s.w_rate
+        lay, n, cw = self.layout, self.n, self._weights()
+        h = lay.horizon
+        diag = (cw.diag_goal if ref.goal is not None else cw.diag).copy()
         zz = diag[: lay.u0].reshape(h + 1, lay.n_z)
-        ws = self._state_weights()
-        zz[1:, 2 + 3 * np.arange(n)] += s.w_heading * ws[:, None]
-        zz[1:, :2] += s.w_goal * self.omega[:, None] if ref.goal is not None else 0.0
-        xy = np.zeros(h + 1)
         if ref.track is not None and ref.track_weight is not None:
             tw = np.asarray(ref.track_weight, dtype=float)
-            wt = np.concatenate([[0.0], ws])
+            wt = cw.ws0
             zz[:, 0] += wt * tw[:, 0, 0]
             zz[:, 1] += wt * tw[:, 1, 1]
             xy = wt * tw[:, 0, 1]
+        else:
+            xy = np.zeros(h + 1)
         if ref.posture_weight is not None:
             pw = np.asarray(ref.posture_weight, dtype=float)
-            wt = np.concatenate([[0.0], self.omega])[:, None] * pw
+            wt = cw.omega0[:, None] * pw
             zz[:, 3 + 3 * np.arange(n)] += wt
             zz[:, 4 + 3 * np.arange(n)] += wt
         return diag, xy
@@ -717,48 +716,45 @@ class MpcProblem:
 
     def q_vector(self, ref: Reference) -> FloatArray:
         """Linear cost term of the QP for references ``ref``."""
-        s, lay, n = self.settings, self.layout, self.n
+        s, lay, n, cw = self.settings, self.layout, self.n, self._weights()
         h = lay.horizon
-        q = np.zeros(lay.n_w)
+        q = cw.q.copy()  # the slacks' w_slack; zero elsewhere
         uu = q[lay.u0 : lay.s0].reshape(h, lay.n_u)
-        uu[:, :2] -= 2.0 * s.w_track * self.omega[:, None] * np.asarray(ref.v_ref)
+        uu[:, :2] -= cw.q_track * np.asarray(ref.v_ref)
         uu[0, :] -= 2.0 * s.w_rate * np.asarray(ref.u_prev)
         zz = q[: lay.u0].reshape(h + 1, lay.n_z)
-        ws = self._state_weights()
         phi = np.asarray(ref.phi_ref, dtype=float)  # (N,) or (H, N): broadcast by the product
-        zz[1:, 2 : 2 + 3 * n : 3] -= 2.0 * s.w_heading * ws[:, None] * phi
+        zz[1:, 2 : 2 + 3 * n : 3] -= cw.q_heading * phi
         if ref.goal is not None and s.w_goal > 0:
             zz[1:, :2] -= 2.0 * s.w_goal * self.omega[:, None] * np.asarray(ref.goal)[1:]
         if ref.track is not None and ref.track_weight is not None:
-            wt = np.concatenate([[0.0], ws])[:, None, None] * np.asarray(ref.track_weight)
+            wt = cw.ws0[:, None, None] * np.asarray(ref.track_weight)
             zz[:, :2] -= 2.0 * np.einsum("kij,kj->ki", wt, np.asarray(ref.track, dtype=float))
         post = self._posture_targets(ref)
         if post is not None:
-            wt = np.concatenate([[0.0], self.omega])[:, None] * np.asarray(ref.posture_weight)
+            wt = cw.omega0[:, None] * np.asarray(ref.posture_weight)
             zz[:, 3 + 3 * np.arange(n)] -= 2.0 * wt * post[:, :, 0]
             zz[:, 4 + 3 * np.arange(n)] -= 2.0 * wt * post[:, :, 1]
-        q[lay.s0 :] = s.w_slack
         return q
 
     def cost_constant(self, ref: Reference) -> float:
         """Constant part of the cost (so that :meth:`cost` is the full stage sum)."""
-        s, n, h = self.settings, self.n, self.horizon
-        c = s.w_track * float((self.omega[:, None] * np.asarray(ref.v_ref) ** 2).sum())
+        s, n, h, cw = self.settings, self.n, self.horizon, self._weights()
+        c = s.w_track * float((cw.omega_col * np.asarray(ref.v_ref) ** 2).sum())
         c += s.w_rate * float((np.asarray(ref.u_prev) ** 2).sum())
-        ws = self._state_weights()
         phi = np.asarray(ref.phi_ref, dtype=float)  # (N,) or (H, N): broadcast by the product
         if phi.shape not in ((n,), (h, n)):
             phi = np.broadcast_to(phi, (h, n))
-        c += s.w_heading * float((ws[:, None] * phi**2).sum())
+        c += s.w_heading * float((cw.ws_col * phi**2).sum())
         if ref.goal is not None and s.w_goal > 0:
             c += s.w_goal * float(np.sum(self.omega[:, None] * np.asarray(ref.goal)[1:] ** 2))
         if ref.track is not None and ref.track_weight is not None:
-            wt = np.concatenate([[0.0], ws])[:, None, None] * np.asarray(ref.track_weight)
+            wt = cw.ws0[:, None, None] * np.asarray(ref.track_weight)
             r = np.asarray(ref.track, dtype=float)
             c += float(np.einsum("ki,kij,kj->", r, wt, r))
         post = self._posture_targets(ref)
         if post is not None:
-            wt = np.concatenate([[0.0], self.omega])[:, None] * np.asarray(ref.posture_weight)
+            wt = cw.omega0[:, None] * np.asarray(ref.posture_weight)
             c += float(np.sum(wt[:, :, None] * post**2))
         return c
 
@@ -914,6 +910,55 @@ class MpcProblem:
             phi_ref = wrap_to(heading + back, phis)
         up = np.zeros(self.model.n_u) if u_prev is None else np.asarray(u_prev, dtype=float)
         return Reference(v_ref=v_ref, phi_ref=phi_ref, u_prev=up, goal=goal_path)
+
+
+@dataclass(frozen=True)
+class _CostWeights:
+    """The parts of the cost terms that do not depend on the reference, derived once per
+    problem from its settings and stage grid (the same arithmetic, to the bit, as computing
+    them on every QP): half the Hessian's diagonal without the route and posture terms (with
+    and without the goal term), the linear term's slack entries, and weight columns."""
+
+    diag: FloatArray  # (n_w,)
+    diag_goal: FloatArray  # (n_w,), with the goal term
+    q: FloatArray  # (n_w,): w_slack on the slacks, zero elsewhere
+    q_track: FloatArray  # (H, 1): 2 w_track omega_k
+    q_heading: FloatArray  # (H, 1): 2 w_heading ws_k
+    ws0: FloatArray  # (H+1,): 0, then the state weights ws_1..ws_H
+    omega0: FloatArray  # (H+1,): 0, then omega_1..omega_H
+    omega_col: FloatArray  # (H, 1)
+    ws_col: FloatArray  # (H, 1)
+
+    @staticmethod
+    def of(problem: MpcProblem) -> _CostWeights:
+        s, lay, n = problem.settings, problem.layout, problem.n
+        h, nu = lay.horizon, lay.n_u
+        omega, ws = problem.omega, problem._state_weights()
+        bases = []
+        for goal in (False, True):
+            diag = np.zeros(lay.n_w)
+            uu = diag[lay.u0 : lay.s0].reshape(h, nu)
+            uu[:, :2] += s.w_track * omega[:, None]
+            uu[:, 2:] += s.w_internal * omega[:, None]
+            uu += s.w_rate
+            uu[:-1] += s.w_rate
+            zz = diag[: lay.u0].reshape(h + 1, lay.n_z)
+            zz[1:, 2 + 3 * np.arange(n)] += s.w_heading * ws[:, None]
+            if goal:
+                zz[1:, :2] += s.w_goal * omega[:, None]
+            bases.append(diag)
+        q = np.zeros(lay.n_w)
+        q[lay.s0 :] = s.w_slack
+        out = _CostWeights(
+            diag=bases[0], diag_goal=bases[1], q=q,
+            q_track=2.0 * s.w_track * omega[:, None],
+            q_heading=2.0 * s.w_heading * ws[:, None],
+            ws0=np.concatenate([[0.0], ws]), omega0=np.concatenate([[0.0], omega]),
+            omega_col=omega[:, None], ws_col=ws[:, None],
+        )
+        for a in vars(out).values():
+            a.flags.writeable = False
+        return out
 
 
 def _with_data(pattern: sp.csc_matrix, data: FloatArray) -> sp.csc_matrix:

@@ -74,21 +74,26 @@ def route_reference(
     x_lower: FloatArray,
     end: str = "continue",
     posture: PostureTargets | None = None,
+    s0: float | None = None,
 ) -> Reference:
     """The :class:`~npd_mpc.mpc.problem.Reference` of one candidate (module docstring).
 
     ``speed`` [m/s] is the route speed v_r; ``end`` = "continue" (a velocity command: the route
     goes on straight past its end) or "stop" (a goal: the carrot stops at the end, and the
-    velocity reference slows down to reach it exactly)."""
+    velocity reference slows down to reach it exactly). ``s0``: the route's arc length at
+    ``z``'s object centre (``route.project``), when the caller has it already."""
     h = problem.horizon
     times = problem.stage_times  # (H+1,)
-    p = np.asarray(z[:2], dtype=float)
-    s0 = float(np.asarray(route.project(p)).reshape(()))
-    s = s0 + speed * times
+    at = route.project(np.asarray(z[:2], dtype=float)) if s0 is None else s0
+    s = (at if isinstance(at, float) else float(np.asarray(at).reshape(()))) + speed * times
     if end == "stop":
         s = np.minimum(s, route.length)
-    r = np.asarray(route.point(s), dtype=float).reshape(h + 1, 2)
-    tang = np.asarray(route.tangent(s), dtype=float).reshape(h + 1, 2)
+    frame = getattr(route, "frame", None)  # points and tangents from one segment search
+    if frame is not None:
+        r, tang = frame(s)
+    else:
+        r = np.asarray(route.point(s), dtype=float).reshape(h + 1, 2)
+        tang = np.asarray(route.tangent(s), dtype=float).reshape(h + 1, 2)
     nrm = np.empty_like(tang)
     nrm[:, 0], nrm[:, 1] = -tang[:, 1], tang[:, 0]
     tw = (w_contour * nrm[:, :, None] * nrm[:, None, :]
@@ -105,7 +110,9 @@ def route_reference(
     target = heading[:, None] + back[None, :]  # (H, N)
     first = wrap_to(target[0], phis)
     steps = wrap_to(target[1:] - target[:-1], 0.0)
-    phi_ref = np.concatenate([first[None, :], first[None, :] + np.cumsum(steps, axis=0)])
+    phi_ref = np.empty_like(target)
+    phi_ref[0] = first
+    phi_ref[1:] = first[None, :] + np.cumsum(steps, axis=0)
     ref = Reference(v_ref=v_ref, phi_ref=phi_ref, u_prev=np.asarray(u_prev, dtype=float),
                     track=r, track_weight=tw, x_sign=np.asarray(x_sign, dtype=float),
                     x_lower=np.asarray(x_lower, dtype=float))
