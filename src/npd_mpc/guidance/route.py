@@ -130,9 +130,7 @@ class Route:
             ss = min(max(s, 0.0), math.inf if self.open_end else self.length)
             j = min(max(bisect.bisect_right(self._s0_list, ss) - 1, 0), len(self._seg_len) - 1)
             return self.points[j] + (ss - self._s0[j]) * self._tan[j]
-        ss = self._clamp(np.asarray(s, dtype=float))
-        j = self._segment(ss)
-        return self.points[j] + (ss - self._s0[j])[..., None] * self._tan[j]
+        return self.frame(s)[0]
 
     def tangent(self, s: ArrayLike) -> FloatArray:
         """Unit tangent(s) at ``s`` [m] (of the segment that starts at or before s)."""
@@ -140,7 +138,7 @@ class Route:
         return self._tan[self._segment(ss)]
 
     def frame(self, s: ArrayLike) -> tuple[FloatArray, FloatArray]:
-        """(:meth:`point`, :meth:`tangent`) at arc lengths ``s`` (K,) [m], from one segment
+        """(:meth:`point`, :meth:`tangent`) at arc length(s) ``s`` [m], from one segment
         search."""
         ss = self._clamp(np.asarray(s, dtype=float))
         j = self._segment(ss)

@@ -653,17 +653,6 @@ class MpcProblem:
         self._hessian: sp.csc_matrix | None = None
         self._cost_cache: tuple[Reference, tuple] | None = None
 
-    def _state_weights(self) -> FloatArray:
-        """Integral weight of each stage point z_1..z_H (that of the stage leading to it), with
-        the terminal multiplier on the last one, (H,)."""
-        w = self.__dict__.get("_ws")
-        if w is None:
-            w = self.omega.copy()
-            w[-1] *= self.settings.w_terminal
-            w.flags.writeable = False
-            self._ws = w
-        return w
-
     def _weights(self) -> _CostWeights:
         """The cost's reference-independent arrays (:class:`_CostWeights`), derived once."""
         w = self.__dict__.get("_cw")
@@ -740,12 +729,12 @@ class MpcProblem:
     def cost_constant(self, ref: Reference) -> float:
         """Constant part of the cost (so that :meth:`cost` is the full stage sum)."""
         s, n, h, cw = self.settings, self.n, self.horizon, self._weights()
-        c = s.w_track * float((cw.omega_col * np.asarray(ref.v_ref) ** 2).sum())
+        c = s.w_track * float((self.omega[:, None] * np.asarray(ref.v_ref) ** 2).sum())
         c += s.w_rate * float((np.asarray(ref.u_prev) ** 2).sum())
         phi = np.asarray(ref.phi_ref, dtype=float)  # (N,) or (H, N): broadcast by the product
         if phi.shape not in ((n,), (h, n)):
             phi = np.broadcast_to(phi, (h, n))
-        c += s.w_heading * float((cw.ws_col * phi**2).sum())
+        c += s.w_heading * float((cw.ws[:, None] * phi**2).sum())
         if ref.goal is not None and s.w_goal > 0:
             c += s.w_goal * float(np.sum(self.omega[:, None] * np.asarray(ref.goal)[1:] ** 2))
         if ref.track is not None and ref.track_weight is not None:
@@ -916,8 +905,12 @@ class MpcProblem:
 class _CostWeights:
     """The parts of the cost terms that do not depend on the reference, derived once per
     problem from its settings and stage grid (the same arithmetic, to the bit, as computing
-    them on every QP): half the Hessian's diagonal without the route and posture terms (with
-    and without the goal term), the linear term's slack entries, and weight columns."""
+    them on every QP): the state weights, half the Hessian's diagonal without the route and
+    posture terms (with and without the goal term), the linear term's slack entries, and weight
+    columns."""
+
+    ws: FloatArray  # (H,): integral weight of each stage point z_1..z_H (that of the stage
+    #                 leading to it), with the terminal multiplier w_terminal on the last one
 
     diag: FloatArray  # (n_w,)
     diag_goal: FloatArray  # (n_w,), with the goal term
@@ -926,14 +919,14 @@ class _CostWeights:
     q_heading: FloatArray  # (H, 1): 2 w_heading ws_k
     ws0: FloatArray  # (H+1,): 0, then the state weights ws_1..ws_H
     omega0: FloatArray  # (H+1,): 0, then omega_1..omega_H
-    omega_col: FloatArray  # (H, 1)
-    ws_col: FloatArray  # (H, 1)
 
     @staticmethod
     def of(problem: MpcProblem) -> _CostWeights:
         s, lay, n = problem.settings, problem.layout, problem.n
         h, nu = lay.horizon, lay.n_u
-        omega, ws = problem.omega, problem._state_weights()
+        omega = problem.omega
+        ws = omega.copy()
+        ws[-1] *= s.w_terminal
         bases = []
         for goal in (False, True):
             diag = np.zeros(lay.n_w)
@@ -950,11 +943,10 @@ class _CostWeights:
         q = np.zeros(lay.n_w)
         q[lay.s0 :] = s.w_slack
         out = _CostWeights(
-            diag=bases[0], diag_goal=bases[1], q=q,
+            ws=ws, diag=bases[0], diag_goal=bases[1], q=q,
             q_track=2.0 * s.w_track * omega[:, None],
             q_heading=2.0 * s.w_heading * ws[:, None],
             ws0=np.concatenate([[0.0], ws]), omega0=np.concatenate([[0.0], omega]),
-            omega_col=omega[:, None], ws_col=ws[:, None],
         )
         for a in vars(out).values():
             a.flags.writeable = False
