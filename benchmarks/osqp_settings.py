@@ -95,10 +95,13 @@ def record(sc: Scenario, steps: int | None) -> tuple[list[Recorded], dict[str, A
         out = iterate(self, qp, x0)
         options.update({k: v for k, v in self.options.items() if k != "max_iter"},
                        time_limit=1e10)  # no wall-time stops in the replay
-        # a copy: the problem may reuse its arrays for the next QP
-        kept = dataclasses.replace(qp, P=qp.P.copy(), A=qp.A.copy(), q=qp.q.copy(),
-                                   l=qp.l.copy(), u=qp.u.copy())
-        recs.append(Recorded(kept, np.array(x0, copy=True), y0, int(out[2]), self.iteration_cap))
+        # as OSQP saw it (about the backend's origin), and a copy: the problem may reuse its
+        # arrays for the next QP
+        seen, x_seen = self.as_solved(qp, x0)
+        kept = dataclasses.replace(seen, P=seen.P.copy(), A=seen.A.copy(), q=seen.q.copy(),
+                                   l=seen.l.copy(), u=seen.u.copy())
+        recs.append(Recorded(kept, np.array(x_seen, copy=True), y0, int(out[2]),
+                             self.iteration_cap))
         return out
 
     osqp_.OsqpBackend._iterate = spy  # type: ignore[method-assign]

@@ -98,9 +98,10 @@ def record(sc: Scenario) -> tuple[list[Recorded], dict[str, Any], Any]:
         if self.timed and self.retry:
             options.update({k: v for k, v in self.options.items() if k != "rho"},
                            time_limit=1e10, max_iter=self.rescue_cap)
-            kept = dataclasses.replace(qp, P=qp.P.copy(), A=qp.A.copy(), q=qp.q.copy(),
-                                       l=qp.l.copy(), u=qp.u.copy())
-            recs.append(Recorded(kept, np.array(x0, copy=True), y0, int(out[2]), rho,
+            seen, x_seen = self.as_solved(qp, x0)  # about the backend's origin, as OSQP saw it
+            kept = dataclasses.replace(seen, P=seen.P.copy(), A=seen.A.copy(),
+                                       q=seen.q.copy(), l=seen.l.copy(), u=seen.u.copy())
+            recs.append(Recorded(kept, np.array(x_seen, copy=True), y0, int(out[2]), rho,
                                  float(self.problem.settings.osqp_rho)))
             layout[:] = [self.problem.layout]
         return out

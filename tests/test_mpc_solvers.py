@@ -115,6 +115,64 @@ def test_ipopt_takes_the_hessian_values_per_solve() -> None:
     assert np.max(np.abs(plain.u - want.u)) > 1e-3  # the values did change the solution
 
 
+def test_a_centred_qp_has_the_solution_less_the_origin() -> None:
+    """QpData.centred(o) is the same QP in w - o: its exact solution (a dense KKT solve, 1e-9)
+    plus o is the original's, the finite bounds move by A o and the infinite ones stay."""
+    rng = np.random.default_rng(11)
+    n, m = 9, 4
+    pattern = (rng.uniform(size=(n, n)) < 0.4) | np.eye(n, dtype=bool)
+    qp = _equality_qp(rng, n, m, pattern | pattern.T)
+    qp.w_bar = rng.standard_normal(n)
+    origin = 1e3 * rng.standard_normal(n)
+    moved = qp.centred(origin)
+    assert np.allclose(_kkt(moved, n) + origin, _kkt(qp, n), rtol=0.0, atol=1e-9)
+    assert np.array_equal(moved.l[:n], qp.l[:n]) and np.array_equal(moved.u[:n], qp.u[:n])
+    assert np.allclose(moved.l[n:], qp.l[n:] - qp.A.toarray()[n:] @ origin, atol=1e-9)
+    assert np.array_equal(moved.w_bar, qp.w_bar - origin)
+    assert moved.P is qp.P and moved.A is qp.A  # the matrices (and their patterns) are shared
+
+
+def _moved(dx: float, dy: float, guided: bool):
+    """bench-standard (plain or guided MPC) with the whole scene moved by (dx, dy) [m]."""
+    from npd_mpc.scenario import scenario_from_dict
+
+    d = load_scenario("bench-standard").model_dump()
+    for q in d["team"]["q0"]:
+        q[0] += dx
+        q[1] += dy
+    for ob in d["obstacles"]:
+        ob["center"] = [ob["center"][0] + dx, ob["center"][1] + dy]
+    d["strategy"].update(guided=guided, qp_budget=10.0)  # no wall-time stops
+    return scenario_from_dict(d)
+
+
+@pytest.mark.parametrize("guided", [False, True])
+def test_the_closed_loop_does_not_depend_on_where_the_origin_is(guided: bool) -> None:
+    """bench-standard, and the same scene 1118 m away (moved by (1000, -500) m): the same ADMM
+    iterations at every step and the same applied inputs (to 1e-6; positions of 1e3 m carry
+    1e-13 m rounding). OSQP solves each QP about the object's position. In world coordinates
+    its relative tolerances loosened with the distance (the plain run took 405 against 910
+    ADMM iterations over 6 s, and its plans used 1.2 cm of clearance slack against 1 mm)."""
+    runs = []
+    for dx, dy in ((0.0, 0.0), (1000.0, -500.0)):
+        sc = _moved(dx, dy, guided)
+        team = sc.build_team()
+        world = sc.build_world(team)
+        ctrl = MpcController(team, sc.strategy, world, sc.command_velocity(), solver="osqp")
+        simulate(team, sc.q0_array(), ctrl, 2.5, dt=sc.dt, control_period=sc.control_period,
+                 world=world)
+        runs.append(ctrl)
+    near, far = runs
+    iters = [[r.get("iterations") for r in c.results] for c in runs]
+    assert iters[0] == iters[1]
+    if guided:  # the comparisons ran too, and the same in both
+        assert any(r.get("candidates_solved", 1) > 1 for r in near.results)
+        assert [r.get("route") for r in near.results] == [r.get("route") for r in far.results]
+    else:  # round the obstacle, where the tolerance told
+        assert max(i for i in iters[0] if i is not None) > 15
+    assert np.allclose(np.asarray(near.applied), np.asarray(far.applied), rtol=0.0, atol=1e-6)
+
+
 def test_budget_stops_fall_back_or_keep_a_feasible_iterate() -> None:
     """A QP that needs more ADMM iterations than allowed ends at the budget: its iterate is kept
     only if the constraints hold to 10 eps ('inaccurate'), else the solve fails."""

@@ -13,6 +13,11 @@ the constraint matrix's always do, both within the pattern of the first solve (c
 different pattern sets OSQP up again). Primal and dual variables are warm-started from the
 previous solution shifted by the elapsed stages. ``adaptive_rho_interval`` is fixed
 (iteration-based rho adaptation), so runs are deterministic unless the time budget is hit.
+Each QP is solved in coordinates centred at the object's current position
+(:meth:`~npd_mpc.mpc.problem.QpData.centred`, :attr:`OsqpBackend.origin`): OSQP's relative
+tolerances scale with the magnitude of A w and of the bounds, so in world coordinates the same
+scene 100 m from the origin was solved to a looser tolerance (2.4 cm of clearance slack on
+bench-standard moved by (100, 100) m, against none) and took different ADMM iterations.
 
 Real-time budget: each QP may take at most :attr:`OsqpBackend.iteration_cap` ADMM iterations,
 a retry from cold duals included (in closed loop ``step_max_iter`` for the active candidate,
@@ -115,6 +120,10 @@ class OsqpBackend(Backend):
         self._pattern: tuple[np.ndarray, ...] | None = None
         self._pattern_of: tuple[np.ndarray, ...] = ()
         self._y: FloatArray | None = None
+        #: the point the loaded QP is solved about, as a decision vector (the object's position
+        #: at the linearisation point in every stage's position entries, zero elsewhere): OSQP
+        #: sees w - origin; None for a QP without a linearisation point
+        self.origin: FloatArray | None = None
         self._shift_perms: dict[int | bytes, np.ndarray] = {}
         s = problem.settings
         self.time_limit = qp_time_limit(s, candidates) if realtime else NO_TIME_LIMIT
@@ -167,6 +176,7 @@ class OsqpBackend(Backend):
         self._solver = None
         self._pattern = None
         self._y = None
+        self.origin = None
 
     def shift_duals(self, m: int | np.ndarray) -> None:
         """Shift the stored dual variables by ``m`` stages, or by the stage map ``m`` (H,)
@@ -210,6 +220,9 @@ class OsqpBackend(Backend):
         """Set OSQP up with ``qp``, or update its vectors and matrix values in place when the
         sparsity pattern is the one it was set up with."""
         pr = self.problem
+        self.origin = origin = self._origin_of(qp)
+        if origin is not None:
+            qp = qp.centred(origin)
         own = qp.P.indices is pr.P_pattern.indices and qp.A.indices is pr.A_pattern.indices
         p = qp.P if own else upper_csc(qp.P)  # the problem's own patterns are upper / CSC
         a = qp.A if own or sp.isspmatrix_csc(qp.A) else qp.A.tocsc()
@@ -228,6 +241,27 @@ class OsqpBackend(Backend):
         self._pattern = tuple(np.array(x, copy=True) for x in pattern)
         # compared by identity first: the problem's own pattern arrays are never changed
         self._pattern_of = pattern if own else self._pattern
+
+    def _origin_of(self, qp: QpData) -> FloatArray | None:
+        """:attr:`origin` for ``qp``: the object's position at its linearisation point (stage
+        0) in the position entries of every stage; None when it has no linearisation point."""
+        lay = self.problem.layout
+        if qp.w_bar is None or qp.w_bar.shape != (lay.n_w,):
+            return None
+        origin = np.zeros(lay.n_w)
+        origin[: lay.u0].reshape(lay.horizon + 1, lay.n_z)[:, :2] = qp.w_bar[:2]
+        return origin
+
+    def as_solved(self, qp: QpData, x0: FloatArray) -> tuple[QpData, FloatArray]:
+        """``qp`` (the one loaded last) and a primal guess as OSQP solves them, about
+        :attr:`origin` (for replaying a loop's QPs in a workspace of one's own)."""
+        if self.origin is None:
+            return qp, x0
+        return qp.centred(self.origin), x0 - self.origin
+
+    def _local(self, x0: FloatArray) -> FloatArray:
+        """A primal guess in world coordinates, in OSQP's (less :attr:`origin`)."""
+        return x0 if self.origin is None else x0 - self.origin
 
     def _update(self, q: FloatArray, lo: FloatArray, hi: FloatArray, px: FloatArray,
                 ax: FloatArray) -> bool:
@@ -291,7 +325,7 @@ class OsqpBackend(Backend):
             # alone with the initial rho, within what is left of the budget
             solver.update_settings(rho=self.problem.settings.osqp_rho, time_limit=left,
                                    max_iter=spare)
-            solver.warm_start(x=x0, y=np.zeros(n_rows))
+            solver.warm_start(x=self._local(x0), y=np.zeros(n_rows))
             raw, more, prim, x, y = self._run()
             solver.update_settings(time_limit=limit, max_iter=self.iteration_cap)
             iters += more
@@ -321,7 +355,8 @@ class OsqpBackend(Backend):
             solver.update_settings(max_iter=max_iter)
         if float(solver.settings.time_limit) != limit:
             solver.update_settings(time_limit=limit)
-        solver.warm_start(x=x0, y=self._y if self._y is not None else np.zeros(qp.A.shape[0]))
+        solver.warm_start(x=self._local(x0),
+                          y=self._y if self._y is not None else np.zeros(qp.A.shape[0]))
         return limit
 
     def _iterate_phases(self, qp: QpData, x0: FloatArray
@@ -362,6 +397,8 @@ class OsqpBackend(Backend):
         w = None
         if status in ("solved", "inaccurate") and x is not None and np.isfinite(x).all():
             w = np.array(x, dtype=float)
+            if self.origin is not None:
+                w += self.origin  # back to world coordinates
             self._y = np.array(y, dtype=float)
         elif status in ("solved", "inaccurate"):
             status = "failed"

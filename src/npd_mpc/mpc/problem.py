@@ -294,6 +294,19 @@ class QpData:
                     f"(> {limit:g}): the plan's rollout nears an arm singularity X_i = 0")
         return None
 
+    def centred(self, origin: FloatArray) -> QpData:
+        """The same QP in the variables w' = w - ``origin``: the linear term q + H origin (H the
+        full Hessian of the upper triangle P), the finite bounds less A origin. Its solution is
+        the original's less ``origin``, with the same duals and residuals. A solver with relative
+        tolerances (OSQP's ``eps_rel``) is then as accurate wherever the world's origin is."""
+        p = self.P
+        h_o = p @ origin + p.T @ origin - p.diagonal() * origin
+        shift = self.A @ origin
+        lo = np.where(self.l > -INF, self.l - shift, self.l)  # "no bound" stays
+        hi = np.where(self.u < INF, self.u - shift, self.u)
+        w_bar = None if self.w_bar is None else self.w_bar - origin
+        return QpData(p, self.q + h_o, self.A, lo, hi, self.row_blocks, w_bar)
+
 
 class _Pattern:
     """COO triplets in a fixed order, mapped once onto the CSC data order."""
