@@ -142,7 +142,7 @@ def _moved(dx: float, dy: float, guided: bool):
         q[1] += dy
     for ob in d["obstacles"]:
         ob["center"] = [ob["center"][0] + dx, ob["center"][1] + dy]
-    d["strategy"].update(guided=guided, qp_budget=10.0)  # no wall-time stops
+    d["strategy"].update(guided=guided, qp_budget=10.0, osqp_centred=True)  # no wall-time stops
     return scenario_from_dict(d)
 
 
@@ -150,9 +150,10 @@ def _moved(dx: float, dy: float, guided: bool):
 def test_the_closed_loop_does_not_depend_on_where_the_origin_is(guided: bool) -> None:
     """bench-standard, and the same scene 1118 m away (moved by (1000, -500) m): the same ADMM
     iterations at every step and the same applied inputs (to 1e-6; positions of 1e3 m carry
-    1e-13 m rounding). OSQP solves each QP about the object's position. In world coordinates
-    its relative tolerances loosened with the distance (the plain run took 405 against 910
-    ADMM iterations over 6 s, and its plans used 1.2 cm of clearance slack against 1 mm)."""
+    1e-13 m rounding), with osqp_centred: OSQP solves each QP about the object's position. In
+    world coordinates (the default) its relative tolerances loosen with the distance (the
+    plain run took 405 against 910 ADMM iterations over 6 s, and its plans used 1.2 cm of
+    clearance slack against 1 mm)."""
     runs = []
     for dx, dy in ((0.0, 0.0), (1000.0, -500.0)):
         sc = _moved(dx, dy, guided)

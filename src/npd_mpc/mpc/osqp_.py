@@ -13,11 +13,12 @@ the constraint matrix's always do, both within the pattern of the first solve (c
 different pattern sets OSQP up again). Primal and dual variables are warm-started from the
 previous solution shifted by the elapsed stages. ``adaptive_rho_interval`` is fixed
 (iteration-based rho adaptation), so runs are deterministic unless the time budget is hit.
-Each QP is solved in coordinates centred at the object's current position
+With ``osqp_centred`` each QP is solved in coordinates centred at the object's current position
 (:meth:`~npd_mpc.mpc.problem.QpData.centred`, :attr:`OsqpBackend.origin`): OSQP's relative
-tolerances scale with the magnitude of A w and of the bounds, so in world coordinates the same
-scene 100 m from the origin was solved to a looser tolerance (2.4 cm of clearance slack on
-bench-standard moved by (100, 100) m, against none) and took different ADMM iterations.
+tolerances scale with the magnitude of A w and of the bounds, so in world coordinates (the
+default) the same scene 100 m from the origin is solved to a looser tolerance (2.4 cm of
+clearance slack on bench-standard moved by (100, 100) m, against none) with other ADMM
+iterations.
 
 Real-time budget: each QP may take at most :attr:`OsqpBackend.iteration_cap` ADMM iterations,
 a retry from cold duals included (in closed loop ``step_max_iter`` for the active candidate,
@@ -244,9 +245,11 @@ class OsqpBackend(Backend):
 
     def _origin_of(self, qp: QpData) -> FloatArray | None:
         """:attr:`origin` for ``qp``: the object's position at its linearisation point (stage
-        0) in the position entries of every stage; None when it has no linearisation point."""
+        0) in the position entries of every stage; None when ``osqp_centred`` is off or the QP
+        has no linearisation point."""
         lay = self.problem.layout
-        if qp.w_bar is None or qp.w_bar.shape != (lay.n_w,):
+        if (not self.problem.settings.osqp_centred or qp.w_bar is None
+                or qp.w_bar.shape != (lay.n_w,)):
             return None
         origin = np.zeros(lay.n_w)
         origin[: lay.u0].reshape(lay.horizon + 1, lay.n_z)[:, :2] = qp.w_bar[:2]

@@ -352,6 +352,20 @@ class MpcSettings(ValidatedModel):
         "fewer runs kept their step tails within target (298 against 312): the easy steps get "
         "faster, the hard ones less so.",
     )
+    osqp_centred: bool = Field(
+        default=False,
+        description="Solve each QP in coordinates centred at the object's current position "
+        "(OSQP backend; QpData.centred). OSQP's relative tolerance scales with |A w| and the "
+        "bounds, which in world coordinates carry the object's position, so off, a scene far "
+        "from the world's origin is solved to a looser tolerance. Moved by (100, 100) m, "
+        "bench-standard's guided run planned with 2.4 cm of clearance slack off and none on; "
+        "on, the moved scenes give the same iterations and inputs as the original. Off by "
+        "default because near the origin it tightened the tolerance and cost the tail "
+        "targets (at 2e59db7, on: 314 against 316 reference-batch runs within both, the plain "
+        "MPC 231 against 240 arrivals, ~0.2 ms more per solve). The results/ figures are with "
+        "it off. Turn it on, or move the scene near the origin, when positions are tens of "
+        "metres or more.",
+    )
     osqp_polish: bool = Field(
         default=False,
         description="Polish each OSQP answer (OSQP's polishing: the KKT system of the active set "
