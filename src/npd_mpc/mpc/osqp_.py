@@ -260,7 +260,7 @@ class OsqpBackend(Backend):
         :attr:`origin` (for replaying a loop's QPs in a workspace of one's own)."""
         if self.origin is None:
             return qp, x0
-        return qp.centred(self.origin), x0 - self.origin
+        return qp.centred(self.origin), self._local(x0)
 
     def _local(self, x0: FloatArray) -> FloatArray:
         """A primal guess in world coordinates, in OSQP's (less :attr:`origin`)."""
