@@ -430,6 +430,36 @@ def test_one_point_queries_are_the_vectorised_ones_bit_for_bit(open_end):
     ss = np.concatenate([[-1.0, r.length + 2.0], r._s0, rng.uniform(0.0, r.length, 30)])
     p_f, t_f = r.frame(ss)
     assert np.array_equal(p_f, r.point(ss)) and np.array_equal(t_f, r.tangent(ss))
+    # segment_frame: the same, and per-segment weights / headings indexed by its segments are
+    # the per-point formulas' values to the bit (the guided references use them)
+    p_s, t_s, seg = r.segment_frame(ss)
+    assert np.array_equal(p_s, p_f) and np.array_equal(t_s, t_f)
+    nrm = np.stack([-t_f[:, 1], t_f[:, 0]], axis=1)
+    tw = 7.0 * nrm[:, :, None] * nrm[:, None, :] + 0.5 * t_f[:, :, None] * t_f[:, None, :]
+    assert np.array_equal(r.segment_weights(7.0, 0.5)[seg], tw)
+    assert np.array_equal(r.segment_headings[seg], r.heading(ss))
+    # a new pair of weights is not the cached one: W t = w_tangent t, W n = w_normal n
+    w2 = r.segment_weights(2.0, 3.0)[seg]
+    np.testing.assert_allclose(np.einsum("kij,kj->ki", w2, t_f), 3.0 * t_f, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.einsum("kij,kj->ki", w2, nrm), 2.0 * nrm, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("open_end", [False, True])
+def test_distance_is_to_the_nearest_route_point(open_end):
+    """distance(p) = |p - point(project(p))| (to rounding, 1e-12 m), for one point and for many,
+    on and off the polyline, at vertices and beyond both ends (beyond the last only with
+    open_end)."""
+    rng = np.random.default_rng(5)
+    pts = np.cumsum(rng.normal(size=(7, 2)), axis=0)
+    r = Route("x", "detour", pts, open_end=open_end)
+    probes = np.vstack([pts, rng.normal(size=(50, 2)) * 3.0 + pts.mean(axis=0),
+                        pts[-1] + 4.0 * (pts[-1] - pts[-2]), pts[0] - 4.0 * (pts[1] - pts[0])])
+    near = r.point(r.project(probes))
+    want = np.hypot(*(probes - near).T)
+    np.testing.assert_allclose(r.distance(probes), want, rtol=0, atol=1e-12)
+    beyond = float(r.distance(probes[-2]))
+    assert (beyond < 1e-9) == open_end  # on the last segment's extension
+    assert r.distance(pts[2]) == 0.0
 
 
 # ------------------------------------------------------------------------------ errors, drawing

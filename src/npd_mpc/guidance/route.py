@@ -145,6 +145,36 @@ class Route:
         tan = self._tan[j]
         return self.points[j] + (ss - self._s0[j])[..., None] * tan, tan
 
+    def segment_frame(self, s: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+        """:meth:`frame` at arc lengths ``s`` (K,) [m], and the segment index of each (for the
+        per-segment quantities of :meth:`segment_weights` and :meth:`segment_headings`)."""
+        ss = self._clamp(s)
+        j = self._segment(ss)
+        tan = self._tan[j]
+        return self.points[j] + (ss - self._s0[j])[..., None] * tan, tan, j
+
+    def segment_weights(self, w_normal: float, w_tangent: float) -> FloatArray:
+        """Per segment (S, 2, 2): ``w_normal`` n n' + ``w_tangent`` t t' (t its unit tangent,
+        n = t turned by +90 degrees); kept for the last pair of weights."""
+        hit = self.__dict__.get("_weights")
+        if hit is not None and hit[0] == (w_normal, w_tangent):
+            return hit[1]  # type: ignore[no-any-return]
+        tang = self._tan
+        nrm = np.empty_like(tang)
+        nrm[:, 0], nrm[:, 1] = -tang[:, 1], tang[:, 0]
+        out = (w_normal * nrm[:, :, None] * nrm[:, None, :]
+               + w_tangent * tang[:, :, None] * tang[:, None, :])
+        self._weights = ((w_normal, w_tangent), out)
+        return out
+
+    @property
+    def segment_headings(self) -> FloatArray:
+        """Heading of each segment's tangent (S,) [rad]."""
+        hit = self.__dict__.get("_headings")
+        if hit is None:
+            hit = self._headings = np.arctan2(self._tan[:, 1], self._tan[:, 0])
+        return hit  # type: ignore[no-any-return]
+
     def heading(self, s: ArrayLike) -> FloatArray:
         """Heading(s) of the tangent at ``s`` [rad]."""
         t = self.tangent(s)
@@ -177,8 +207,15 @@ class Route:
         """Distance(s) [m] of ``p`` (2,) or (K, 2) to the route (its extension with open_end): a
         float or a (K,) array."""
         pts = np.asarray(p, dtype=float)
-        q = self.point(self.project(pts))
-        return np.hypot(*(pts - q).T) if pts.ndim > 1 else float(np.hypot(*(pts - q)))
+        if pts.shape == (2,):  # one point: the same arithmetic without the (K, S) arrays
+            rx, ry = pts[0] - self._ax, pts[1] - self._ay
+        else:
+            rx, ry = pts[:, :1] - self._ax, pts[:, 1:] - self._ay  # (K, S)
+        # each segment's nearest point (project's), the nearest of them
+        u = np.minimum(np.maximum(rx * self._tx + ry * self._ty, 0.0), self._hi)
+        dx, dy = rx - u * self._tx, ry - u * self._ty
+        d = np.sqrt((dx * dx + dy * dy).min(axis=-1))
+        return float(d) if pts.ndim == 1 else d
 
     def extended(self, length: float) -> Route:
         """A copy whose last segment is longer by ``length`` [m] (>= 0)."""

@@ -30,6 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ..guidance.route import Route
 from ..team import FloatArray
 from .problem import MpcProblem, Reference, wrap_to
 from .settings import MpcSettings
@@ -88,20 +89,21 @@ def route_reference(
     s = (at if isinstance(at, float) else float(np.asarray(at).reshape(()))) + speed * times
     if end == "stop":
         s = np.minimum(s, route.length)
-    frame = getattr(route, "frame", None)  # points and tangents from one segment search
-    if frame is not None:
-        r, tang = frame(s)
+    if isinstance(route, Route):  # per-segment weights and headings, from one segment search
+        r, tang, seg = route.segment_frame(s)
+        tw = route.segment_weights(w_contour, w_lag)[seg]
+        heading = route.segment_headings[seg[1:]]  # (H,)
     else:
         r = np.asarray(route.point(s), dtype=float).reshape(h + 1, 2)
         tang = np.asarray(route.tangent(s), dtype=float).reshape(h + 1, 2)
-    nrm = np.empty_like(tang)
-    nrm[:, 0], nrm[:, 1] = -tang[:, 1], tang[:, 0]
-    tw = (w_contour * nrm[:, :, None] * nrm[:, None, :]
-          + w_lag * tang[:, :, None] * tang[:, None, :])
+        nrm = np.empty_like(tang)
+        nrm[:, 0], nrm[:, 1] = -tang[:, 1], tang[:, 0]
+        tw = (w_contour * nrm[:, :, None] * nrm[:, None, :]
+              + w_lag * tang[:, :, None] * tang[:, None, :])
+        heading = np.arctan2(tang[1:, 1], tang[1:, 0])  # (H,)
     # stage velocities: the carrot's displacement over each stage (exact on straight pieces,
     # slows to the goal with end = "stop")
     v_ref = (r[1:] - r[:-1]) / problem.steps[:, None]
-    heading = np.arctan2(tang[1:, 1], tang[1:, 0])  # (H,)
     n = problem.n
     phis = np.asarray(z[2::3][:n], dtype=float)
     back = np.where(np.asarray(x_sign) < 0.0, math.pi, 0.0)
