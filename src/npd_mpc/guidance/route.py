@@ -140,13 +140,11 @@ class Route:
     def frame(self, s: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """(:meth:`point`, :meth:`tangent`) at arc length(s) ``s`` [m], from one segment
         search."""
-        ss = self._clamp(np.asarray(s, dtype=float))
-        j = self._segment(ss)
-        tan = self._tan[j]
-        return self.points[j] + (ss - self._s0[j])[..., None] * tan, tan
+        p, tan, _ = self.segment_frame(np.asarray(s, dtype=float))
+        return p, tan
 
     def segment_frame(self, s: FloatArray) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
-        """:meth:`frame` at arc lengths ``s`` (K,) [m], and the segment index of each (for the
+        """:meth:`frame` at arc lengths ``s`` [m], and the segment index of each (for the
         per-segment quantities of :meth:`segment_weights` and :meth:`segment_headings`)."""
         ss = self._clamp(s)
         j = self._segment(ss)
