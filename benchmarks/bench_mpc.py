@@ -143,6 +143,17 @@ def pooled(runs: list[dict[str, Any]]) -> dict[str, Any]:
     clearance and grasp error."""
     ms = np.concatenate([r["times_ms"] for r in runs])
     out = dict(runs[0])
+    n = min(len(r["times_ms"]) for r in runs)
+    # each step's fastest repeat: the same closed loop (the same QPs, where `same_loop`), so
+    # what is left of its tail is the algorithm's, not a slow spell of the machine's
+    t_min = np.min([r["times_ms"][:n] for r in runs], axis=0)
+    its = [r["iterations"] for r in runs]
+    out["minima"] = {
+        "median_ms": float(np.median(t_min)), "p95_ms": float(np.percentile(t_min, 95)),
+        "max_ms": float(t_min.max()),
+        "same_loop": all(i is not None and len(i) == len(its[0]) and (i == its[0]).all()
+                         for i in its),
+    }
     if runs[0]["split"]:
         out["split"] = {k: float(np.median([r["split"][k] for r in runs])) for k in runs[0]["split"]}
     out.update(
@@ -183,10 +194,12 @@ def run(scenario: Scenario, backend: str, steps: int) -> dict[str, Any]:
                    dt=scenario.dt, control_period=scenario.control_period, world=world)
     out = ctrl.summary()
     split = {}
+    iterations = None
     if backend == "do-mpc":
         times = np.array(ctrl.times) * 1e3
     else:
         times = np.array([r["solve_ms"] for r in ctrl.results])
+        iterations = np.array([r.get("iterations", -1) for r in ctrl.results])
         parts = {k: np.array([r[f"t_{k}_ms"] for r in ctrl.results])
                  for k in ("clearance", "linearise", "solve")}
         parts["other"] = times - sum(parts.values())
@@ -194,6 +207,7 @@ def run(scenario: Scenario, backend: str, steps: int) -> dict[str, Any]:
     return {
         "split": split,
         "times_ms": times,
+        "iterations": iterations,
         "backend": backend,
         "status": res.status,
         "steps": len(res.control_steps),
@@ -249,6 +263,18 @@ def table(rows: list[dict[str, Any]], ref: float | None) -> str:
     return "\n".join(lines)
 
 
+def minima_table(rows: list[dict[str, Any]]) -> str:
+    """Median and tail of each step's fastest repeat (:func:`pooled`'s ``minima``)."""
+    lines = ["| backend | median [ms] | p95 / median | max / median | the same iterations in every repeat |",
+             "|---|---|---|---|---|"]
+    for r in rows:
+        m = r["minima"]
+        same = "yes" if m["same_loop"] else "no" if r["iterations"] is not None else "-"
+        lines.append(f"| {r['backend']} | {m['median_ms']:.2f} | {m['p95_ms'] / m['median_ms']:.2f} "
+                     f"| {m['max_ms'] / m['median_ms']:.2f} | {same} |")
+    return "\n".join(lines)
+
+
 def split_table(rows: list[dict[str, Any]]) -> str:
     """Where a step goes (medians over the steps of each part, so they need not add up)."""
     lines = ["| backend | clearance rows [ms] | linearisation [ms] | solver [ms] | other [ms] |",
@@ -259,6 +285,14 @@ def split_table(rows: list[dict[str, Any]]) -> str:
             lines.append(f"| {r['backend']} | {sp['clearance']:.2f} | {sp['linearise']:.2f} | "
                          f"{sp['solve']:.2f} | {sp['other']:.2f} |")
     return "\n".join(lines)
+
+
+#: what the per-step minima table shows
+MINIMA_TEXT = ("Each step's fastest repeat (per-step minima over the runs, as "
+               "`benchmarks/step_tails.py` takes them): where every repeat solved the same QPs, "
+               "what is left of the tail is the algorithm's; the table above pools every step "
+               "of every repeat, the machine's slow spells included. The targets are judged on "
+               "the table above.")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -301,7 +335,8 @@ def main(argv: list[str] | None = None) -> int:
     text = [f"# MPC benchmark ({sc.name}, {args.steps} closed-loop steps x {args.repeat} runs)",
             "", f"Machine: {host}; clock: {args.clock}", "",
             f"Command: `.venv/bin/python {cmd.strip()}`", "", table(rows, ref), "",
-            "Where a step goes (medians):", "", split_table(rows)]
+            "Where a step goes (medians):", "", split_table(rows), "",
+            MINIMA_TEXT, "", minima_table(rows)]
     if args.scaling:
         configs = [(3, 20), (6, 20), (12, 20), (3, 10), (3, 40)]
         mine = [b for b in args.backends if b != "do-mpc"]
@@ -317,13 +352,16 @@ def main(argv: list[str] | None = None) -> int:
                           flush=True)
         srows = [pooled(v) for v in sper.values()]
         text += ["", f"## Step time against N and horizon (ring formations, 30 steps x "
-                 f"{args.repeat} runs)", "", table(srows, None), "", split_table(srows)]
+                 f"{args.repeat} runs)", "", table(srows, None), "", split_table(srows), "",
+                 MINIMA_TEXT, "", minima_table(srows)]
         for b in [b for b in args.backends if b != "do-mpc"]:
-            med = {r["backend"].split(" ")[-1]: r["median_ms"] for r in srows
-                   if r["backend"].startswith(b + " N=3")}
+            ring = [r for r in srows if r["backend"].startswith(b + " N=3")]
+            med = {r["backend"].split(" ")[-1]: r["median_ms"] for r in ring}
+            low = {r["backend"].split(" ")[-1]: r["minima"]["median_ms"] for r in ring}
             if {"H=10", "H=20", "H=40"} <= med.keys():
                 text += ["", f"{b}: median step H = 10 -> 20 -> 40: x{med['H=20'] / med['H=10']:.2f}"
-                         f", x{med['H=40'] / med['H=20']:.2f} per doubling"]
+                         f", x{med['H=40'] / med['H=20']:.2f} per doubling (per-step minima: "
+                         f"x{low['H=20'] / low['H=10']:.2f}, x{low['H=40'] / low['H=20']:.2f})"]
     publish(text, args.out)
     return 0
 

@@ -9,9 +9,12 @@ Every scenario of the seeded families (``npd_mpc.families.generate_batch``) runs
 ``mpc-osqp`` twice: ``guided = false`` (the plain MPC tracking the commanded velocity, what the
 package had before the guidance layer) and the default guided MPC, both judged by the same
 definition of success (arrival, no contact, grasp kept). Printed / written: success per family
-and overall with 95 % Wilson intervals, the median and 95th percentile of the per-run median
-step time [ms], and, for the guided MPC, the routes it started on. This is a benchmark, not a
-test: its figures depend on the machine (stated in the output).
+and overall with 95 % Wilson intervals, the median of the per-run median step time [ms], the
+runs in which the wall-time budget (``qp_budget``) cut a solve short, and, for the guided MPC,
+the routes it started on. This is a benchmark, not a test: its figures depend on the machine
+(stated in the output). Only the wall-time stops make a run's outcome depend on the machine's
+load (the iteration budgets are deterministic), so the runs that failed with such stops are
+listed by name: on a slower or busier host, those are the ones to suspect of a changed outcome.
 """
 
 from __future__ import annotations
@@ -28,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 VARIANTS = {"plain": {"guided": False}, "guided": {}}
 
@@ -48,6 +52,7 @@ def _run(job: tuple[dict[str, Any], str, str]) -> dict[str, Any]:
             "success": bool(m["success"]), "status": m["status"],
             "collided": bool(m["collided"]), "min_clearance": float(m["min_clearance"]),
             "step_ms": (m.get("solve_time_ms") or {}).get("median", math.nan),
+            "time_stop_steps": int(m.get("time_stop_steps", 0)),
             "route": route.split(" ")[0] if route else ""}
 
 
@@ -66,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [(g.data, g.scenario_id, v) for g in gens for v in VARIANTS]
     t0 = time.perf_counter()
     with ProcessPoolExecutor(args.workers) as pool:
-        rows = list(pool.map(_run, jobs, chunksize=1))
+        rows = list(tqdm(pool.map(_run, jobs, chunksize=1), total=len(jobs), desc="runs",
+                         unit="run"))
     wall = time.perf_counter() - t0
     by: dict[tuple[str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in rows:
@@ -84,8 +90,8 @@ def main(argv: list[str] | None = None) -> int:
         f"{args.seed} --family {args.family} --workers {args.workers}`",
         "",
         "| family | plain MPC success | guided MPC success | plain contacts | guided contacts "
-        "| step median [ms] plain / guided |",
-        "|---|---|---|---|---|---|",
+        "| step median [ms] plain / guided | runs with wall-time stops plain / guided |",
+        "|---|---|---|---|---|---|---|",
     ]
     for f in fams:
         cells = []
@@ -96,8 +102,9 @@ def main(argv: list[str] | None = None) -> int:
             cells.append(f"{k}/{n} = {100 * k / n:.1f} % [{100 * lo:.0f}, {100 * hi:.0f}]")
         contacts = [str(sum(r["collided"] for r in by[(v, f)])) for v in VARIANTS]
         steps = [f"{np.nanmedian([r['step_ms'] for r in by[(v, f)]]):.1f}" for v in VARIANTS]
+        stopped = [str(sum(r["time_stop_steps"] > 0 for r in by[(v, f)])) for v in VARIANTS]
         lines.append(f"| {f} | {cells[0]} | {cells[1]} | {contacts[0]} | {contacts[1]} | "
-                     f"{' / '.join(steps)} |")
+                     f"{' / '.join(steps)} | {' / '.join(stopped)} |")
     status = {v: Counter(r["status"] for r in by[(v, "all")]) for v in VARIANTS}
     lines += ["", "Outcomes: " + "; ".join(f"{v}: {dict(c)}" for v, c in status.items()),
               "", "Routes the guided MPC started on: "
@@ -106,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
     if touched:
         lines += ["Contacts (variant, scenario, min clearance [m]): "
                   + ", ".join(f"{v} {i} ({c:+.4f})" for v, i, c in touched), ""]
+    cut = sorted((r["variant"], r["id"], r["time_stop_steps"]) for r in rows
+                 if r["time_stop_steps"] > 0 and not r["success"])
+    lines += ["Failed runs with wall-time stops (variant, scenario, steps cut): "
+              + (", ".join(f"{v} {i} ({k})" for v, i, k in cut) if cut else "none"), ""]
     text = "\n".join(lines)
     print(text)
     if args.out:
