@@ -22,8 +22,10 @@ cost as ``lterm``, X_i >= mu and |platform_i(z) - c| - (r_o + r_p) >= 0 as nonli
 (the clearance soft, with do-mpc's own slack penalty), IPOPT with do-mpc's default collocation.
 Printed: per-step time (the whole MPC step: references, rollout, clearance rows, linearisation,
 solve) median / p95 / max [ms] and their ratios, closed-loop min clearance [m] and max grasp error
-[m], each backend's median relative to do-mpc's, and the split of a step (clearance rows /
-linearisation / solver / other, medians).
+[m], each backend's median relative to do-mpc's, the split of a step (clearance rows /
+linearisation / solver / other, medians), and the same statistics of each step's fastest
+repeat (per-step minima over the ``--repeat`` runs, with whether every repeat took the same
+ADMM / IPOPT iterations: where it did, what is left of the tail is the algorithm's).
 """
 
 from __future__ import annotations
