@@ -19,7 +19,16 @@ FloatArray = NDArray[np.float64]
 
 RouteKind = Literal["line", "direct", "detour"]
 
-__all__ = ["Route", "RouteKind"]
+__all__ = ["Route", "RouteKind", "tangent_weights"]
+
+
+def tangent_weights(tang: FloatArray, w_normal: float, w_tangent: float) -> FloatArray:
+    """(K, 2, 2) weight matrices ``w_normal`` n n' + ``w_tangent`` t t' of unit tangents ``tang``
+    (K, 2), n = t turned by +90 degrees (a route's cross-track and along-track weights)."""
+    nrm = np.empty_like(tang)
+    nrm[:, 0], nrm[:, 1] = -tang[:, 1], tang[:, 0]
+    return (w_normal * nrm[:, :, None] * nrm[:, None, :]
+            + w_tangent * tang[:, :, None] * tang[:, None, :])
 
 
 @dataclass(eq=False)
@@ -157,11 +166,7 @@ class Route:
         hit = self.__dict__.get("_weights")
         if hit is not None and hit[0] == (w_normal, w_tangent):
             return hit[1]  # type: ignore[no-any-return]
-        tang = self._tan
-        nrm = np.empty_like(tang)
-        nrm[:, 0], nrm[:, 1] = -tang[:, 1], tang[:, 0]
-        out = (w_normal * nrm[:, :, None] * nrm[:, None, :]
-               + w_tangent * tang[:, :, None] * tang[:, None, :])
+        out = tangent_weights(self._tan, w_normal, w_tangent)
         self._weights = ((w_normal, w_tangent), out)
         return out
 

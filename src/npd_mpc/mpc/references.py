@@ -30,7 +30,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ..guidance.route import Route
+from ..guidance.route import Route, tangent_weights
 from ..team import FloatArray
 from .problem import MpcProblem, Reference, wrap_to
 from .settings import MpcSettings
@@ -96,10 +96,7 @@ def route_reference(
     else:
         r = np.asarray(route.point(s), dtype=float).reshape(h + 1, 2)
         tang = np.asarray(route.tangent(s), dtype=float).reshape(h + 1, 2)
-        nrm = np.empty_like(tang)
-        nrm[:, 0], nrm[:, 1] = -tang[:, 1], tang[:, 0]
-        tw = (w_contour * nrm[:, :, None] * nrm[:, None, :]
-              + w_lag * tang[:, :, None] * tang[:, None, :])
+        tw = tangent_weights(tang, w_contour, w_lag)
         heading = np.arctan2(tang[1:, 1], tang[1:, 0])  # (H,)
     # stage velocities: the carrot's displacement over each stage (exact on straight pieces,
     # slows to the goal with end = "stop")
